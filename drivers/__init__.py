@@ -7,15 +7,15 @@ import importlib
 from typing import Any
 
 SENSORS: dict[str, str] = {
-    "sim": "drivers.sim:SimPlant",
-    "can": "drivers.can_position:CanPositionSensor",
-    "serial": "drivers.serial_adc:SerialAdcSensor",
-    "modbus": "drivers.modbus_io:ModbusPositionSensor",
+    "sim": "ehss_rt.drivers.sim:SimPlant",
+    "can": "ehss_rt.drivers.can_position:CanPositionSensor",
+    "serial": "ehss_rt.drivers.serial_adc:SerialAdcSensor",
+    "modbus": "ehss_rt.drivers.modbus_io:ModbusPositionSensor",
 }
 
 VALVES: dict[str, str] = {
-    "sim": "drivers.sim:SimPlant",
-    "atos_dhzo": "drivers.atos_dhzo:AtosDhzoValve",
+    "sim": "ehss_rt.drivers.sim:SimPlant",
+    "atos_dhzo": "ehss_rt.drivers.atos_dhzo:AtosDhzoValve",
 }
 
 

@@ -15,13 +15,14 @@ import importlib
 import math
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
-from drivers.base import ESTOP_REASON, Driver
-from ehss_rt.config import ConfigError, Key
+from ehss_rt.drivers.base import ESTOP_REASON, Driver
+
+from ehss_rt.schema import ConfigError, Key
 
 TRANSPORTS: dict[str, str] = {
-    "modbus": "drivers.modbus_io:ModbusAnalogOutput",
-    "serial": "drivers.serial_dac:SerialDacOutput",
-    "can": "drivers.can_aout:CanAnalogOutput",
+    "modbus": "ehss_rt.drivers.modbus_io:ModbusAnalogOutput",
+    "serial": "ehss_rt.drivers.serial_dac:SerialDacOutput",
+    "can": "ehss_rt.drivers.can_aout:CanAnalogOutput",
 }
 
 

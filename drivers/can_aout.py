@@ -22,8 +22,9 @@ from __future__ import annotations
 import time
 from typing import Any, ClassVar
 
-from drivers import can_bus
-from ehss_rt.config import Key
+from ehss_rt.drivers import can_bus
+
+from ehss_rt.schema import Key
 
 INT16_MAX = 32767
 

@@ -31,7 +31,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import can
 
-from ehss_rt.config import Key
+from ehss_rt.schema import Key
 
 Handler = Callable[[bytearray, int], None]  # (data, stamp_ns)
 

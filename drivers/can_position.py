@@ -20,10 +20,11 @@ import struct
 import time
 from typing import Any, ClassVar
 
-from drivers import can_bus
-from drivers.base import FAULT, OK, STALE, Driver, PositionSample
-from drivers.device_clock import DeviceClock
-from ehss_rt.config import Key
+from ehss_rt.drivers import can_bus
+from ehss_rt.drivers.base import FAULT, OK, STALE, Driver, PositionSample
+from ehss_rt.drivers.device_clock import DeviceClock
+
+from ehss_rt.schema import Key
 
 _FORMATS = {(2, True): "h", (2, False): "H", (4, True): "i", (4, False): "I"}
 

@@ -29,8 +29,9 @@ import time
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
-from drivers.base import OK, Driver, PositionSample
-from ehss_rt.config import ConfigError, Key
+from ehss_rt.drivers.base import OK, Driver, PositionSample
+
+from ehss_rt.schema import ConfigError, Key
 
 # --------------------------------------------------------------------------------------------
 # Pure codecs

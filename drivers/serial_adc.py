@@ -20,11 +20,12 @@ from __future__ import annotations
 import time
 from typing import Any, ClassVar
 
-from drivers import serial_codec as codec
-from drivers import serial_link
-from drivers.base import FAULT, OK, STALE, Driver, PositionSample
-from drivers.device_clock import DeviceClock
-from ehss_rt.config import Key
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers import serial_link
+from ehss_rt.drivers.base import FAULT, OK, STALE, Driver, PositionSample
+from ehss_rt.drivers.device_clock import DeviceClock
+
+from ehss_rt.schema import Key
 
 
 def two_point(x_lo: float, y_lo: float, x_hi: float, y_hi: float) -> tuple[float, float]:

@@ -18,9 +18,10 @@ from __future__ import annotations
 import time
 from typing import Any, ClassVar
 
-from drivers import serial_codec as codec
-from drivers import serial_link
-from ehss_rt.config import Key
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers import serial_link
+
+from ehss_rt.schema import Key
 
 INT16_MAX = 32767
 

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import serial
 
-from drivers import serial_codec as codec
+from ehss_rt.drivers import serial_codec as codec
 
 # pyserial's PARITY_NONE / EVEN / ODD are these letters; pyserial itself is imported when a
 # port opens, not when a valve config that merely lists this transport is loaded.
@@ -240,7 +240,7 @@ def release(link: SerialLink) -> None:
 
 def link_options(default_port: str = "") -> dict[str, Any]:
     """The port keys every serial driver section has (they must agree on a shared port)."""
-    from ehss_rt.config import Key
+    from ehss_rt.schema import Key
 
     return {
         "port": Key(str, default_port, "serial device (or '@hil': the HIL server's pty)"),

@@ -13,7 +13,8 @@ import math
 import time
 from typing import Any, ClassVar
 
-from drivers.base import OK, Driver, PositionSample
+from ehss_rt.drivers.base import OK, Driver, PositionSample
+
 from ehss_rt.plant import make_plant
 
 

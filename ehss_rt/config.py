@@ -11,74 +11,15 @@ from __future__ import annotations
 
 import copy
 import difflib
-import math
 import tomllib
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ehss_rt.resources import config_path
+from ehss_rt.schema import ConfigError, Key
 
 DEFAULT_CONFIG = "bench-sim.toml"
-
-
-class ConfigError(ValueError):
-    """A configuration problem, described in one line."""
-
-
-@dataclass(frozen=True)
-class Key:
-    """One configuration key: its type, default, unit and allowed values."""
-
-    type: type
-    default: Any
-    doc: str = ""
-    unit: str = ""
-    min: float | None = None
-    max: float | None = None
-    choices: tuple[Any, ...] | None = None
-    optional: bool = False  # None (absent) is a valid value: "derive it"
-    min_exclusive: bool = False
-
-    def check(self, dotted: str, value: Any) -> Any:
-        if value is None:
-            if self.optional:
-                return None
-            raise ConfigError(f"{dotted}: a value is required")
-        value = _coerce(dotted, self.type, value)
-        if self.choices is not None and value not in self.choices:
-            allowed = ", ".join(repr(c) for c in self.choices)
-            raise ConfigError(f"{dotted}: {value!r} is not one of {allowed}")
-        if isinstance(value, float) and not math.isfinite(value):
-            raise ConfigError(f"{dotted}: {value!r} is not a finite number")
-        unit = f" {self.unit}" if self.unit else ""
-        if self.min is not None:
-            if value < self.min or (self.min_exclusive and value == self.min):
-                op = ">" if self.min_exclusive else ">="
-                raise ConfigError(f"{dotted}: {value!r} must be {op} {self.min}{unit}")
-        if self.max is not None and value > self.max:
-            raise ConfigError(f"{dotted}: {value!r} must be <= {self.max}{unit}")
-        return value
-
-
-def _coerce(dotted: str, kind: type, value: Any) -> Any:
-    if kind is bool:
-        if isinstance(value, bool):
-            return value
-    elif kind is int:
-        if isinstance(value, int) and not isinstance(value, bool):
-            return value
-    elif kind is float:
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            return float(value)
-    elif kind is str:
-        if isinstance(value, str):
-            return value
-    elif kind is list:
-        if isinstance(value, list):
-            return value
-    raise ConfigError(f"{dotted}: expected {kind.__name__}, got {type(value).__name__} {value!r}")
 
 
 Schema = dict[str, "Key | Schema"]
@@ -237,7 +178,7 @@ def base_schema() -> Schema:
 
 
 def _driver_schema(role: str, name: str) -> Schema:
-    import drivers
+    from ehss_rt import drivers
 
     table = drivers.SENSORS if role == "sensor" else drivers.VALVES
     if name not in table:

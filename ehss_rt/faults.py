@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.base import FAULT, STALE, Driver, PositionSample
+from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 
 SENSOR_KINDS = ("dropout", "freeze", "spike", "nan", "current_out_of_range", "noise_burst",
                 "latency", "disconnect")

@@ -8,8 +8,8 @@ import shutil
 import subprocess
 from typing import Any
 
-from drivers.base import OK, PositionSample
 from ehss_rt import rt
+from ehss_rt.drivers.base import OK, PositionSample
 from ehss_rt.loop import Loop
 from ehss_rt.recorder import NullRecorder
 from ehss_rt.runner import percentile_from_hist, timing_summary

@@ -15,8 +15,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-import drivers
-from ehss_rt import rt
+from ehss_rt import drivers, rt
 from ehss_rt.config import ConfigError, public
 from ehss_rt.log import get_logger
 from ehss_rt.loop import COLUMNS, Loop, LoopStats, StopRequests

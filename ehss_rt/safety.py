@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from drivers.base import ESTOP_REASON, FAULT, OK
+from ehss_rt.drivers.base import ESTOP_REASON, FAULT, OK
 
 STARTING = 0
 RUNNING = 1

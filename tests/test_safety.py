@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import math
 
+from ehss_rt.drivers.base import FAULT, OK, STALE, PositionSample
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers.base import FAULT, OK, STALE, PositionSample
 from ehss_rt.config import SAFETY
 from ehss_rt.safety import DONE, RUNNING, STARTING, STOPPING, TRIPPED, Supervisor
 
@@ -215,7 +215,7 @@ def test_dry_run_never_enables_and_lists_each_limit_once():
 
 
 def test_an_estop_reported_by_the_valve_is_an_estop_trip():
-    from drivers.base import ESTOP_REASON
+    from ehss_rt.drivers.base import ESTOP_REASON
 
     sup = Supervisor(safety(), DT, Valve())
     sample = PositionSample()

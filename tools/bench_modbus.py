@@ -33,11 +33,11 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
 
-from drivers.atos_dhzo import AtosDhzoValve  # noqa: E402
-from drivers.base import OK  # noqa: E402
-from drivers.modbus_io import ModbusPositionSensor  # noqa: E402
+from ehss_rt.drivers.atos_dhzo import AtosDhzoValve  # noqa: E402
+from ehss_rt.drivers.base import OK  # noqa: E402
+from ehss_rt.drivers.modbus_io import ModbusPositionSensor  # noqa: E402
+
 from ehss_rt.config import load_config  # noqa: E402
 from ehss_rt.hil.launch import _substitute  # noqa: E402
 

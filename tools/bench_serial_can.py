@@ -22,24 +22,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 import can  # noqa: E402
+from ehss_rt.drivers import can_bus as cb  # noqa: E402
+from ehss_rt.drivers import load  # noqa: E402
+from ehss_rt.drivers import serial_codec as codec  # noqa: E402
+from ehss_rt.drivers.atos_dhzo import load_transport  # noqa: E402
+from ehss_rt.drivers.base import OK  # noqa: E402
+from ehss_rt.drivers.can_position import CanPositionSensor, encode_position  # noqa: E402
+from ehss_rt.drivers.serial_adc import SerialAdcSensor  # noqa: E402
 
-from drivers import can_bus as cb  # noqa: E402
-from drivers import load  # noqa: E402
-from drivers import serial_codec as codec  # noqa: E402
-from drivers.atos_dhzo import load_transport  # noqa: E402
-from drivers.base import OK  # noqa: E402
-from drivers.can_position import CanPositionSensor, encode_position  # noqa: E402
-from drivers.serial_adc import SerialAdcSensor  # noqa: E402
 from ehss_rt.config import _validate, load_config  # noqa: E402
 from ehss_rt.hil.launch import start_server  # noqa: E402
 

@@ -26,10 +26,10 @@ import random
 import time
 from typing import Any
 
-from drivers import can_bus as cb
-from drivers.can_aout import CanAnalogOutput
-from drivers.can_position import CanPositionSensor, encode_position
 from ehss_rt.config import _validate
+from ehss_rt.drivers import can_bus as cb
+from ehss_rt.drivers.can_aout import CanAnalogOutput
+from ehss_rt.drivers.can_position import CanPositionSensor, encode_position
 from ehss_rt.hil.core import RealTimePlant
 from ehss_rt.hil.pty_server import CAN_FAULTS, Fault, ReceivedLog, serve_device
 

@@ -10,7 +10,7 @@ import threading
 import time
 from typing import Any
 
-from drivers.sim import PlantSimulator
+from ehss_rt.drivers.sim import PlantSimulator
 
 
 class RealTimePlant:

@@ -44,8 +44,8 @@ import tty
 from dataclasses import dataclass
 from typing import Any, TextIO
 
-from drivers.modbus_io import AnalogScale, LinearScale, RegisterCodec
 from ehss_rt.config import ConfigError
+from ehss_rt.drivers.modbus_io import AnalogScale, LinearScale, RegisterCodec
 from ehss_rt.hil.core import RealTimePlant
 
 FAULT_KINDS = ("stop", "exception", "garbage", "exit", "burnout")

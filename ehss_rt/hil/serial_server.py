@@ -20,10 +20,10 @@ import random
 import time
 from typing import Any
 
-from drivers import serial_codec as codec
-from drivers.serial_adc import SerialAdcSensor
-from drivers.serial_link import wire_time_s
 from ehss_rt.config import _validate
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers.serial_adc import SerialAdcSensor
+from ehss_rt.drivers.serial_link import wire_time_s
 from ehss_rt.hil.core import RealTimePlant
 from ehss_rt.hil.pty_server import SERIAL_FAULTS, Fault, ReceivedLog, serve_device
 
@@ -50,7 +50,7 @@ class SerialBoard:
 
     def __init__(self, cfg: dict[str, Any], plant: RealTimePlant, fault: Fault,
                  log: ReceivedLog, t0: float) -> None:
-        from drivers.serial_adc import Calibration
+        from ehss_rt.drivers.serial_adc import Calibration
 
         self.plant = plant
         self.fault = fault

@@ -11,8 +11,7 @@ import uuid
 from typing import Any
 
 import can
-
-from drivers import can_bus as cb
+from ehss_rt.drivers import can_bus as cb
 
 
 def channel_name() -> str:

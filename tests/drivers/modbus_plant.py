@@ -11,25 +11,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ehss_rt.config import load_config
+from ehss_rt.hil.launch import _substitute
+
 REPO = Path(__file__).resolve().parents[2]
-
-
-def _real_drivers_package() -> None:
-    """pytest puts tests/ on sys.path, where tests/drivers/ (no __init__.py) can be taken for
-    a namespace package ``drivers`` that hides the real one (no SENSORS, no load). Put the
-    checkout first and drop such an impostor, so ``import drivers`` is the project's."""
-    if str(REPO) not in sys.path:
-        sys.path.insert(0, str(REPO))
-    mod = sys.modules.get("drivers")
-    if mod is not None and getattr(mod, "__file__", None) is None:
-        for name in [n for n in sys.modules if n == "drivers" or n.startswith("drivers.")]:
-            del sys.modules[name]
-
-
-_real_drivers_package()
-
-from ehss_rt.config import load_config  # noqa: E402
-from ehss_rt.hil.launch import _substitute  # noqa: E402
 
 CONFIGS = {"tcp": REPO / "config" / "hil-modbus-tcp.toml",
            "rtu": REPO / "config" / "hil-modbus-rtu.toml"}

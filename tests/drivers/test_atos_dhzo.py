@@ -1,4 +1,4 @@
-"""drivers.atos_dhzo: the DHZO-AE valve driver over its Modbus transport, against the HIL
+"""ehss_rt.drivers.atos_dhzo: the DHZO-AE valve driver over its Modbus transport, against the HIL
 plant server (a real pymodbus server in a child process). Every safety property is asserted
 on what the server received, the way the valve would have seen it."""
 
@@ -10,11 +10,16 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from ehss_rt.drivers.atos_dhzo import (
+    TRANSPORTS,
+    AnalogOutputTransport,
+    AtosDhzoValve,
+    load_transport,
+)
+from ehss_rt.drivers.modbus_io import ModbusAnalogOutput
 from modbus_plant import PlantServer
 
-import drivers
-from drivers.atos_dhzo import TRANSPORTS, AnalogOutputTransport, AtosDhzoValve, load_transport
-from drivers.modbus_io import ModbusAnalogOutput
+from ehss_rt import drivers
 from ehss_rt.config import ConfigError, load_config
 
 

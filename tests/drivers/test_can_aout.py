@@ -10,13 +10,13 @@ from typing import Any
 
 import pytest
 from can_node import VirtualNode, channel_name
+from ehss_rt.drivers import can_bus as cb
+from ehss_rt.drivers.atos_dhzo import AnalogOutputTransport
+from ehss_rt.drivers.can_aout import CanAnalogOutput, volts_to_counts
+from ehss_rt.drivers.can_position import CanPositionSensor, encode_position
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import can_bus as cb
-from drivers.atos_dhzo import AnalogOutputTransport
-from drivers.can_aout import CanAnalogOutput, volts_to_counts
-from drivers.can_position import CanPositionSensor, encode_position
 from ehss_rt.config import _validate
 
 NODE = 9

@@ -10,12 +10,12 @@ from typing import Any
 import can
 import pytest
 from can_node import VirtualNode, channel_name
+from ehss_rt.drivers import can_bus as cb
+from ehss_rt.drivers.base import FAULT, OK, STALE
+from ehss_rt.drivers.can_position import CanPositionSensor, encode_position, position_struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from drivers import can_bus as cb
-from drivers.base import FAULT, OK, STALE
-from drivers.can_position import CanPositionSensor, encode_position, position_struct
 from ehss_rt.config import _validate
 
 NODE = 5
@@ -328,7 +328,7 @@ def test_sync_after_a_pause_is_stale_not_fault(node: VirtualNode) -> None:
 
 # -- device-clock stamps (drivers/device_clock.py) ------------------------------------------
 
-from drivers.device_clock import DeviceClock  # noqa: E402
+from ehss_rt.drivers.device_clock import DeviceClock  # noqa: E402
 
 
 @given(steps=st.lists(st.tuples(st.integers(0, 5_000_000), st.integers(1, 300)),

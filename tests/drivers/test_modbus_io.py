@@ -1,4 +1,4 @@
-"""drivers.modbus_io: the pure codecs (hypothesis round trips, known vectors, pymodbus's own
+"""ehss_rt.drivers.modbus_io: the pure codecs (hypothesis round trips, known vectors, pymodbus's own
 converters as an independent reference) and the sensor / AO module against the HIL plant
 server -- a real pymodbus server in a child process -- over TCP and over a pty (RTU)."""
 
@@ -10,15 +10,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
-from modbus_plant import PlantServer
-from pymodbus.client import ModbusTcpClient
-
-import drivers
-from drivers.atos_dhzo import AnalogOutputTransport
-from drivers.base import FAULT, OK
-from drivers.modbus_io import (
+from ehss_rt.drivers.atos_dhzo import AnalogOutputTransport
+from ehss_rt.drivers.base import FAULT, OK
+from ehss_rt.drivers.modbus_io import (
     FORMATS,
     ORDERS,
     AnalogScale,
@@ -32,6 +26,12 @@ from drivers.modbus_io import (
     parse_endpoint,
     rtu_frame_ok,
 )
+from hypothesis import given
+from hypothesis import strategies as st
+from modbus_plant import PlantServer
+from pymodbus.client import ModbusTcpClient
+
+from ehss_rt import drivers
 from ehss_rt.config import ConfigError
 
 INT_RANGES = {"int16": (-(1 << 15), (1 << 15) - 1), "uint16": (0, (1 << 16) - 1),

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-import drivers
+from ehss_rt import drivers
 
 PROBE = """
 import sys

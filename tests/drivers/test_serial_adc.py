@@ -11,13 +11,13 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers import serial_link
+from ehss_rt.drivers.base import FAULT, OK, STALE
+from ehss_rt.drivers.serial_adc import SerialAdcSensor
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers import serial_codec as codec
-from drivers import serial_link
-from drivers.base import FAULT, OK, STALE
-from drivers.serial_adc import SerialAdcSensor
 from ehss_rt.config import _validate
 
 # -- CRC-16/MODBUS ---------------------------------------------------------------------------
@@ -468,7 +468,7 @@ def test_read_never_raises_on_any_input(port: tuple[int, str], noise: bytes) -> 
 def test_shared_port_settings_must_agree(port: tuple[int, str]) -> None:
     _, path = port
     with SerialAdcSensor(options(path), {}):
-        from drivers.serial_dac import SerialDacOutput
+        from ehss_rt.drivers.serial_dac import SerialDacOutput
 
         dac_opts = _validate(SerialDacOutput.OPTIONS, {"port": path, "baudrate": 115200},
                              "valve.serial")

@@ -10,13 +10,13 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers.atos_dhzo import AnalogOutputTransport
+from ehss_rt.drivers.serial_adc import SerialAdcSensor
+from ehss_rt.drivers.serial_dac import SerialDacOutput
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers import serial_codec as codec
-from drivers.atos_dhzo import AnalogOutputTransport
-from drivers.serial_adc import SerialAdcSensor
-from drivers.serial_dac import SerialDacOutput
 from ehss_rt.config import _validate
 
 

@@ -11,8 +11,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import drivers
-from drivers.base import FAULT, OK
+from ehss_rt.drivers.base import FAULT, OK
+
+from ehss_rt import drivers
 from ehss_rt.config import load_config
 from ehss_rt.hil.launch import ServerProcess, start_server
 
@@ -45,7 +46,7 @@ def sensor_of(live: dict[str, Any]) -> Any:
 
 
 def transport_of(live: dict[str, Any]) -> Any:
-    from drivers.atos_dhzo import load_transport
+    from ehss_rt.drivers.atos_dhzo import load_transport
 
     name = live["valve"]["transport"]
     return load_transport(name)(live["valve"][name], live)

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import can
 import pytest
+from ehss_rt.drivers import can_bus as cb
+from ehss_rt.drivers.base import FAULT, OK
 from pty_hil import (
     CONFIG,
     REASONS,
@@ -21,8 +23,6 @@ from pty_hil import (
     transport_of,
 )
 
-from drivers import can_bus as cb
-from drivers.base import FAULT, OK
 from ehss_rt.config import load_config
 from ehss_rt.hil.can_server import CanRig
 from ehss_rt.hil.core import RealTimePlant

@@ -7,6 +7,8 @@ import time
 from pathlib import Path
 
 import pytest
+from ehss_rt.drivers import serial_codec as codec
+from ehss_rt.drivers.base import FAULT, OK
 from pty_hil import (
     CONFIG,
     bench_final_error,
@@ -18,8 +20,6 @@ from pty_hil import (
     transport_of,
 )
 
-from drivers import serial_codec as codec
-from drivers.base import FAULT, OK
 from ehss_rt.config import load_config
 from ehss_rt.hil.core import RealTimePlant
 from ehss_rt.hil.pty_server import SERIAL_FAULTS, Fault, ReceivedLog
