@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     lat.add_argument("--seconds", type=float, default=10.0, metavar="S")
     lat.add_argument("--priority", type=int, default=80)
     lat.add_argument("--spin-us", type=float, default=150.0)
+    lat.add_argument("--no-cpu-dma-latency", action="store_true",
+                     help="do not hold /dev/cpu_dma_latency at 0 (cyclictest still does)")
     lat.add_argument("--json", action="store_true")
     mod = sub.add_parser("model", help="a1..a10 of the configured plant beside the paper's")
     mod.add_argument("config", nargs="?")
@@ -195,7 +197,8 @@ def cmd_report(args: argparse.Namespace) -> int:
 def cmd_latency(args: argparse.Namespace) -> int:
     from ehss_rt.latency import format_latency, measure
 
-    out = measure(args.rate, args.seconds, args.priority, args.spin_us)
+    out = measure(args.rate, args.seconds, args.priority, args.spin_us,
+                  dma_latency=not args.no_cpu_dma_latency)
     if args.json:
         _print_json(out)
     else:

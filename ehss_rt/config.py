@@ -40,6 +40,8 @@ LOOP = {
     "cpu": Key(int, -1, "CPU to pin the loop to (-1 = do not pin)", min=-1, max=1023),
     "mlockall": Key(bool, True, "lock the process's memory (avoid page faults)"),
     "gc_freeze": Key(bool, True, "gc.freeze() + gc.disable() for the run"),
+    "cpu_dma_latency": Key(bool, True, "hold /dev/cpu_dma_latency at 0 for the run (no deep "
+                           "C-states: the CPU wakes for the deadline without exit latency)"),
     "overrun_startup_cycles": Key(int, 20, "overruns ignored during the first N cycles", min=0),
     "overrun_max_consecutive": Key(int, 5, "consecutive overruns that end the run", min=1),
     "overrun_max_total": Key(int, 200, "overruns in a run that end it", min=1),

@@ -57,7 +57,8 @@ SAFETY = {"u_max_v": 10.0, "position_min_m": 0.0, "position_max_m": 0.3, "veloci
           "startup_healthy_cycles": 1, "startup_ramp_s": 0.0, "stop_ramp_s": 0.0, "tail_s": 0.0}
 
 
-def measure(rate_hz: float, seconds: float, priority: int, spin_us: float) -> dict[str, Any]:
+def measure(rate_hz: float, seconds: float, priority: int, spin_us: float,
+            dma_latency: bool = True, with_cyclictest: bool = True) -> dict[str, Any]:
     io = _IdleIO()
     dt = 1.0 / rate_hz
     loop = Loop(clock=rt.RealClock(int(spin_us * 1000)), sensor=io, valve=io, controller=io,
@@ -65,7 +66,7 @@ def measure(rate_hz: float, seconds: float, priority: int, spin_us: float) -> di
                 rate_hz=rate_hz, duration_s=seconds, relative_reference=False,
                 overrun_startup_cycles=1 << 30, overrun_max_consecutive=1 << 30,
                 overrun_max_total=1 << 30)
-    status = rt.setup(priority, -1, True, True)
+    status = rt.setup(priority, -1, True, True, dma_latency)
     try:
         stats = loop.run()
     finally:
@@ -78,7 +79,9 @@ def measure(rate_hz: float, seconds: float, priority: int, spin_us: float) -> di
         "rt_status": status.as_dict(), **timing_summary(stats),
         "histogram_us": {str(i): c for i, c in nonzero},
     }
-    out["cyclictest"] = cyclictest(rate_hz, seconds, priority)
+    # cyclictest holds /dev/cpu_dma_latency at 0 itself unless told otherwise (--laptop).
+    out["cyclictest"] = cyclictest(rate_hz, seconds, priority) if with_cyclictest else {
+        "available": False, "skipped": True}
     ct = out["cyclictest"]
     if ct.get("p99") and out["wake_latency_us"]["p99"] == out["wake_latency_us"]["p99"]:
         out["ratio_p99_ours_to_cyclictest"] = out["wake_latency_us"]["p99"] / ct["p99"]
@@ -126,7 +129,9 @@ def format_latency(out: dict[str, Any]) -> str:
         ratio = f"{ours / theirs:8.2f}" if theirs else f"{'-':>8}"
         shown = theirs if theirs is not None else float("nan")
         lines.append(f"  {name:<22}{ours:10.1f}{shown:12.1f}{ratio}")
-    if not ct.get("available"):
+    if ct.get("skipped"):
+        pass
+    elif not ct.get("available"):
         lines.append("  (cyclictest not installed: apt-get install rt-tests)")
     elif ct.get("error"):
         lines.append(f"  cyclictest failed: {ct['error']}")

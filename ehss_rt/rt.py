@@ -12,6 +12,7 @@ import ctypes.util
 import errno
 import gc
 import os
+import struct
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +22,10 @@ CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 MCL_CURRENT = 1
 MCL_FUTURE = 2
+# Writing a 32-bit 0 here asks the kernel's PM QoS to keep every CPU out of deep C-states
+# (no exit latency on a wake-up) for as long as the file stays open; closing it releases the
+# request. cyclictest and LinuxCNC's latency test do the same.
+CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
@@ -45,8 +50,25 @@ class RtStatus:
         return dict(self.steps)
 
 
-def setup(priority: int, cpu: int, lock_memory: bool, gc_freeze: bool) -> RtStatus:
+def setup(priority: int, cpu: int, lock_memory: bool, gc_freeze: bool,
+          dma_latency: bool = False) -> RtStatus:
     status = RtStatus()
+    if dma_latency:
+        try:
+            fd = os.open(CPU_DMA_LATENCY_PATH, os.O_WRONLY | os.O_CLOEXEC)
+        except OSError as exc:
+            status.steps["cpu_dma_latency"] = f"not obtained: {exc.strerror or exc}"
+        else:
+            try:
+                os.write(fd, struct.pack("=i", 0))
+            except OSError as exc:
+                os.close(fd)
+                status.steps["cpu_dma_latency"] = f"not obtained: {exc.strerror or exc}"
+            else:
+                status._saved["dma_fd"] = fd  # held open for the run: closing releases it
+                status.steps["cpu_dma_latency"] = "ok (0 us, held)"
+    else:
+        status.steps["cpu_dma_latency"] = "not requested"
     if priority > 0:
         try:
             status._saved["policy"] = (os.sched_getscheduler(0), os.sched_getparam(0))
@@ -103,6 +125,21 @@ def restore(status: RtStatus) -> None:
             os.sched_setscheduler(0, policy, param)
         except OSError:
             pass
+    if "dma_fd" in saved:
+        os.close(saved.pop("dma_fd"))
+
+
+def cpus_away_from(cpu: int) -> set[int] | None:
+    """The CPUs a side process (recorder writer, status line) should run on when the loop is
+    pinned to ``cpu``: every CPU this process may use but that one; None when there is no
+    such set (not pinned, or a single CPU)."""
+    if cpu < 0:
+        return None
+    try:
+        others = set(os.sched_getaffinity(0)) - {cpu}
+    except (OSError, AttributeError):
+        return None
+    return others or None
 
 
 class RealClock:

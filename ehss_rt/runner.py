@@ -154,7 +154,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             stack.callback(lambda: [signal.signal(s, h) for s, h in old_handlers.items()])
         if loop_cfg["clock"] == "real":
             rt_status = rt.setup(loop_cfg["priority"], loop_cfg["cpu"], loop_cfg["mlockall"],
-                                 loop_cfg["gc_freeze"])
+                                 loop_cfg["gc_freeze"], loop_cfg["cpu_dma_latency"])
         else:
             rt_status = rt.setup(0, -1, False, loop_cfg["gc_freeze"])
         stack.callback(rt.restore, rt_status)

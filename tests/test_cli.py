@@ -75,8 +75,11 @@ def test_latency_reports_percentiles_and_missed_cycles(cli):
                          check=True).stdout)
     assert out["cycles"] + out["missed_cycles"] >= 999
     w = out["wake_latency_us"]
-    assert w["p50"] <= w["p99"] <= w["p999"] <= max(w["max"], w["p999"])
-    assert set(out["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc"}
+    # Percentiles are bin upper edges capped at the largest value seen: ordered, never
+    # above the maximum.
+    assert w["p50"] <= w["p99"] <= w["p999"] <= w["max"]
+    assert set(out["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc",
+                                     "cpu_dma_latency"}
     assert "available" in out["cyclictest"]
 
 

@@ -58,7 +58,8 @@ def test_recording_header_holds_config_versions_and_rt_status(tmp_path: Path):
     header, _ = read_recording(path)
     assert header["config"]["controller"]["kind"] == "sta_do"
     assert header["versions"]["numpy"] == np.__version__
-    assert set(header["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc"}
+    assert set(header["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc",
+                                        "cpu_dma_latency"}
 
 
 def test_valve_stays_disabled_until_the_sensor_is_healthy_then_ramps_in(tmp_path: Path):
