@@ -1,15 +1,17 @@
-"""Loop benchmarks: whole-cycle TET per phase, virtual-clock speed, recording on vs off.
+"""Loop benchmarks: whole-cycle TET per phase, virtual-clock speed, recording on vs off,
+/dev/cpu_dma_latency held vs not (bench TET and ``ehss-rt latency`` beside cyclictest).
 
-    python tools/bench_loop.py [--seconds 10] [--repeats 3] [--json]
+    python tools/bench_loop.py [--seconds 10] [--repeats 3] [--parts virtual,recording,dma,latency]
 
-Every figure is a median over ``--repeats`` runs measured in this invocation, so the ratios
-compare runs made under the same machine load. Prints one JSON object.
+Every figure is a median over ``--repeats`` runs measured in this invocation, alternating the
+variants, so the ratios compare runs made under the same machine load. Prints one JSON object.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
 import tempfile
@@ -19,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from ehss_rt import latency
 from ehss_rt.config import load_config
 from ehss_rt.recorder import read_recording
 from ehss_rt.runner import run, timing_summary
@@ -72,19 +75,80 @@ def real_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
     }
 
 
+def dma_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
+    """The bench run (recording on, as a user runs it) with and without the PM QoS request."""
+    figures: dict[str, dict[str, list[float]]] = {
+        v: {"tet_p50": [], "tet_p99": [], "wake_p50": [], "wake_p99": [], "overruns": []}
+        for v in ("held", "not_held")}
+    status: dict[str, str] = {}
+    for i in range(repeats):
+        for held in (True, False):
+            cfg = load_config(None, ["loop.clock=real", f"loop.duration_s={seconds}",
+                                     f"loop.cpu_dma_latency={'true' if held else 'false'}",
+                                     "loop.overrun_max_consecutive=1000000",
+                                     "loop.overrun_max_total=1000000"])
+            result = run(cfg, record_path=tmp / f"d{i}{held}.ehrec")
+            if held:
+                status = result.rt_status
+            t = timing_summary(result.stats)
+            f = figures["held" if held else "not_held"]
+            f["tet_p50"].append(t["tet_us"]["p50"])
+            f["tet_p99"].append(t["tet_us"]["p99"])
+            f["wake_p50"].append(t["wake_latency_us"]["p50"])
+            f["wake_p99"].append(t["wake_latency_us"]["p99"])
+            f["overruns"].append(result.stats.overruns)
+    med = {v: {k: statistics.median(x) for k, x in f.items()} for v, f in figures.items()}
+    return {"seconds_per_run": seconds, "repeats": repeats, "rt_status_held": status,
+            "median": med, "runs": figures,
+            "tet_p99_ratio_held_to_not": med["held"]["tet_p99"] / med["not_held"]["tet_p99"]}
+
+
+def latency_runs(seconds: float, repeats: int) -> dict[str, Any]:
+    """``ehss-rt latency`` with and without the request, and cyclictest (which holds it
+    itself), alternating, each ``seconds`` long at 1 kHz, SCHED_FIFO 80."""
+    ours: dict[str, list[float]] = {"held": [], "not_held": []}
+    theirs: list[float] = []
+    for _ in range(repeats):
+        for held in (True, False):
+            out = latency.measure(1000.0, seconds, 80, 150.0, dma_latency=held,
+                                  with_cyclictest=False)
+            ours["held" if held else "not_held"].append(out["wake_latency_us"]["p99"])
+        ct = latency.cyclictest(1000.0, seconds, 80)
+        if ct.get("p99"):
+            theirs.append(ct["p99"])
+    res: dict[str, Any] = {"seconds_per_run": seconds, "repeats": repeats,
+                           "wake_p99_us": {"held": ours["held"], "not_held": ours["not_held"],
+                                           "cyclictest": theirs}}
+    if theirs:
+        ct_med = statistics.median(theirs)
+        res["ratio_p99_to_cyclictest"] = {v: statistics.median(x) / ct_med
+                                          for v, x in ours.items()}
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--parts", default="virtual,recording,dma,latency")
     args = ap.parse_args()
+    parts = set(args.parts.split(","))
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
-        out = {
-            "date": time.strftime("%Y-%m-%d"), "machine": platform.platform(),
+        out: dict[str, Any] = {
+            "date": time.strftime("%Y-%m-%d %H:%M"), "machine": platform.platform(),
             "cpu": platform.processor() or platform.machine(), "python": platform.python_version(),
-            "virtual_clock": virtual_speed(args.repeats, tmp),
-            "real_clock_1khz": real_runs(args.seconds, args.repeats, tmp),
+            "load_average_at_start": list(os.getloadavg()),
         }
+        if "virtual" in parts:
+            out["virtual_clock"] = virtual_speed(args.repeats, tmp)
+        if "recording" in parts:
+            out["real_clock_1khz"] = real_runs(args.seconds, args.repeats, tmp)
+        if "dma" in parts:
+            out["cpu_dma_latency_bench"] = dma_runs(args.seconds, args.repeats, tmp)
+        if "latency" in parts:
+            out["cpu_dma_latency_wakeup"] = latency_runs(args.seconds, args.repeats)
+        out["load_average_at_end"] = list(os.getloadavg())
     print(json.dumps(out, indent=2))
 
 
