@@ -2,7 +2,7 @@
 
 Load at rest at 0.05 m, a 0.1 m step at enable (reference 0.15 m), 0.1 sin(4 pi t) V added to
 the valve command, 1 kHz, 30 s. Runs on both plant models: the interval model (Eq. 23 at
-mid-box, what the notes' figures come from) and the full 7-state model (the bench default).
+mid-box, as in docs/model.md's first figures) and the full 7-state model (the bench default).
 Invariants only; the figures themselves are in the README.
 """
 

@@ -22,7 +22,7 @@ closed form, a = h lambda, b = f - z - h v:
 - b > h^2 alpha:   r = (-a + sqrt(a^2 + 4 (b - alpha h^2))) / 2, v+ = v + h alpha,
   u = lambda r + v+  (f - z+ = r^2);
 
-then z+ = z + h u.  The formulas handed down with the brief were re-derived and are checked
+then z+ = z + h u.  These closed forms were re-derived from the implicit equations and are checked
 against the implicit equations above in tests/control/test_differentiator.py: they are right.
 
 Initialisation: on the first sample after ``reset()`` z is set to f (and v to 0), so a

@@ -23,8 +23,8 @@ with sgn set-valued at 0. With w = s_k + h v_k:
   v+ = v_k - h k2 sigma, u = -k1 r sigma + v+.
 
 These were checked (tests/control/test_sta.py): in both branches s+ = s_k + h u satisfies
-s+ = s_k + h (-k1 |s+|^(1/2) sgn(s+) + v+) and v+ = v_k - h k2 sgn(s+).  (The brief's form
-"s+ = -h k1 sqrt|s+| sgn + h v+" drops the s_k term; the identity holds with it.)
+s+ = s_k + h (-k1 |s+|^(1/2) sgn(s+) + v+) and v+ = v_k - h k2 sgn(s+).  (A form sometimes
+quoted, "s+ = -h k1 sqrt|s+| sgn + h v+", drops the s_k term; the identity holds with it.)
 
 What "s" and "u" mean here: the closed form treats u as the *rate* of s. On the rig u is a valve
 voltage and ds/dt = x_l' is about 0.02 m/s per volt, with spool/pressure lags, so s+ is only a

@@ -9,7 +9,7 @@ algebraic loop at a fixed sample time, the previous sample's (limited) command i
 
 On the rig the gain from u to x_l' is ~0.02 m/s/V, not 1, so rho_hat_d ~ -u and Eq. 42 feeds
 u back on itself with gain ~1 per sample: the loop runs away to the +-u_max limit
-(see /work/shared/notes/model-findings.md, section 3).  Kept because it is the paper's law.
+(docs/model.md, section 4).  Kept because it is the paper's law.
 
 ``form="practical"``: nominal input gain b0 and a first-order low-pass filter::
 
@@ -32,17 +32,17 @@ Defaults, from the plant (ehss_rt.plant full model, amplifier front end, i_fs = 
   forces the nominal response x' ~ b0 u_sta, so a b0 below the gain the plant actually has
   during the move slows the loop down (b0 = 0.005: e_l1 23 % *worse* than STA alone);
   larger b0 makes it faster (0.02: settles in 11 s, e_l1 -58 %, but 2.8 % overshoot and it
-  relies on the DO cancelling a gain it has mis-modelled by 4x).  The notes' 0.02 was
+  relies on the DO cancelling a gain it has mis-modelled by 4x).  A b0 of 0.02 was
   identified on an earlier plant reconstruction with ~4x the valve flow gain.
   tests/test_paper_scenario.py identifies b0 from an open-loop +-1 V run on the plant and
   checks the default is within a factor 2.
 - ``W_Q_DEFAULT_RAD_S = 1.0`` rad/s: far below the hydraulic (pressure/load) mode (~45 rad/s
-  on the shipped parameters, ~21 rad/s on the notes' reconstruction) and below the 4 pi rad/s
-  test disturbance, which is therefore mostly left to the STA.  The notes saw 0.5 .. 2 rad/s
-  settle and 10 rad/s diverge; without the filter the compensation integrates with gain 1/dt
-  and destabilises the loop against the spool/pressure lags.  On the shipped plant 0.5 .. 10
-  rad/s all settle; higher w_q buys little e_l1 (-3 % at 10 rad/s) for 13x the command's
-  total variation.
+  on the shipped parameters, ~21 rad/s on that earlier reconstruction) and below the 4 pi
+  rad/s test disturbance, which is therefore mostly left to the STA. On that earlier
+  reconstruction 0.5 .. 2 rad/s settled and 10 rad/s diverged; without the filter the
+  compensation integrates with gain 1/dt and destabilises the loop against the spool/pressure
+  lags. On the shipped plant 0.5 .. 10 rad/s all settle; higher w_q buys little e_l1 (-3 % at
+  10 rad/s) for 13x the command's total variation.
 
 Anti-windup: the STA integrator is frozen on the *total* command (STA + compensation).
 """

@@ -2,9 +2,9 @@
 
 State: coil current i, spool x_s and x_s', chamber pressures p1 and p2, load x_l and x_l'.
 p1 and p2 are integrated separately with Eq. 13/14 rather than through Eq. 17/22d, which
-carries two sign slips and needs p1, p2 anyway (see shared/notes/model-findings.md).
+carries two sign slips and needs p1, p2 anyway (docs/model.md, section 3).
 
-Physics beyond the paper's printed model, all from the notes:
+Physics beyond the paper's printed model, each explained in docs/model.md:
 
 * The spool force is sign(i) i^2 N^2 R1 / (2 R_l^2): the DHZO is a 4/3 valve with two
   solenoids, so a negative current pushes the spool the other way (Eq. 12 with i|i|).
