@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import scipy.io
 
 from ehss_rt.recorder import read_recording
@@ -44,9 +45,41 @@ def test_report_exports_mat_and_csv(cli, tmp_path: Path):
     assert "u_l2_sum" in out and (tmp_path / "r.png").is_file()
 
 
+# Remark II of the paper, as printed (a7 and a8 with their ends in increasing order).
+REMARK_II = {"a1": (7.124e-3, 7.159e-3), "a2": (22.79e-3, 22.91e-3), "a3": (0.9828, 0.9876),
+             "a4": (137.268, 138.628), "a5": (200.0, 200.0), "a6": (2400.0, 2400.0),
+             "a7": (0.0, 315.55e7), "a8": (1.64e6 * 1.4, 1.64e6 * 2.9),
+             "a9": (0.0001256, 0.0001256), "a10": (40.0, 40.0)}
+
+
 def test_model_json_from_an_empty_directory(cli):
+    import tomllib
+
     report = json.loads(cli("model", "--json", check=True).stdout)
-    assert report
+    coef = {c["name"]: c for c in report["coefficients"]}
+    assert set(coef) == set(REMARK_II)
+    for name, (lo, hi) in REMARK_II.items():
+        assert tuple(coef[name]["paper"]) == pytest.approx((lo, hi), rel=1e-12), name
+        ours_lo, ours_hi = coef[name]["ours"]
+        if name in ("a7", "a8"):  # set by the unrecoverable parameters: overlap suffices
+            assert ours_lo < hi and ours_hi > lo, name
+        else:  # the paper prints 4 significant digits: land within 0.1 %
+            assert ours_lo >= lo * (1 - 1e-3) and ours_hi <= hi * (1 + 1e-3), name
+    # a1..a4 recomputed here from the shipped parameters (R_l = R2 -+ R1 x_s over the
+    # spool travel), not taken from the report's own arithmetic.
+    p = tomllib.loads((Path(__file__).resolve().parents[1] / "config" / "plant-paper.toml")
+                      .read_text())
+    r_l = (p["R2"] - p["R1"] * p["x_s_max"], p["R2"] + p["R1"] * p["x_s_max"])
+    n2 = p["N"] ** 2
+    assert coef["a1"]["ours"] == pytest.approx([r_l[0] / n2, r_l[1] / n2], rel=1e-9)
+    assert coef["a2"]["ours"] == pytest.approx([p["R"] * r_l[0] / n2, p["R"] * r_l[1] / n2],
+                                               rel=1e-9)
+    assert coef["a3"]["ours"] == pytest.approx([p["R1"] / r_l[1], p["R1"] / r_l[0]], rel=1e-9)
+    a4 = [n2 * p["R1"] / (2 * r * r * p["m_s"]) for r in (r_l[1], r_l[0])]
+    assert coef["a4"]["ours"] == pytest.approx(a4, rel=1e-9)
+    # a7's formula subtracts n sqrt(p2) / (v2 + v_p2): with p1 = p2 = p_s it is negative, so
+    # the paper's printed lower end of 0 cannot be reached from its own formula.
+    assert coef["a7"]["ours"][0] < 0.0
 
 
 def test_a_trip_exits_with_its_own_code(cli):

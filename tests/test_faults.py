@@ -8,13 +8,14 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from ehss_rt.faults import KINDS, parse_faults, run_case
-from ehss_rt.recorder import read_recording
+from ehss_rt.recorder import read_header, read_recording
 from ehss_rt.safety import DONE, TRIPPED
 
 
@@ -52,8 +53,20 @@ def test_dry_run_with_an_injected_fault_lists_it_and_applies_nothing(cli, tmp_pa
     assert np.all(data[:, header["columns"].index("u_applied_v")] == 0.0)
 
 
+def _rows_on_disk(path: Path) -> int:
+    try:
+        header = read_header(path)
+    except (OSError, ValueError):  # not there yet, or its header not complete yet
+        return 0
+    return (path.stat().st_size - header["data_offset"]) // (8 * len(header["columns"]))
+
+
 def test_sigterm_at_random_moments_always_ends_safe_with_a_readable_recording(tmp_path: Path):
+    """Even runs are signalled at a random moment of the first 2 s (before, during or after
+    start-up: each outcome has its own check); odd runs only once the loop is recording, so
+    at least half of them reach the full check of a stopped run's last row."""
     rng = random.Random(20261213)
+    outcomes: Counter[str] = Counter()
     for i in range(20):
         rec = tmp_path / f"t{i}.ehrec"
         proc = subprocess.Popen(
@@ -61,22 +74,35 @@ def test_sigterm_at_random_moments_always_ends_safe_with_a_readable_recording(tm
              "30", "--record", str(rec), "--set", "loop.priority=0",
              "--set", "safety.stop_ramp_s=0.1", "--set", "loop.overrun_max_consecutive=1000000",
              "--set", "loop.overrun_max_total=1000000"], cwd=tmp_path, stdout=subprocess.DEVNULL)
-        time.sleep(rng.uniform(0.0, 2.0))  # before, during or after start-up
+        in_loop = i % 2 == 1
+        if in_loop:
+            deadline = time.monotonic() + 60  # only bounds a broken run's hang
+            while _rows_on_disk(rec) < 20 and proc.poll() is None:
+                assert time.monotonic() < deadline, i
+                time.sleep(0.02)
+            time.sleep(rng.uniform(0.0, 0.5))
+        else:
+            time.sleep(rng.uniform(0.0, 2.0))  # before, during or after start-up
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=30)
         if rc == -signal.SIGTERM:
             # Before the interpreter reached the handler: nothing was opened yet.
-            assert not rec.exists(), i
+            assert not in_loop and not rec.exists(), i
+            outcomes["before the handler"] += 1
             continue
         assert rc == 0, i
-        if not rec.exists():
-            continue  # stopped before the recorder opened: nothing was energised either
-        header, data = read_recording(rec)
+        data = read_recording(rec)[1] if rec.exists() else np.empty((0, 0))
         if len(data) == 0:
+            # Stopped before the loop's first cycle: the valve was never enabled.
+            assert not in_loop, i
+            outcomes["before the first cycle"] += 1
             continue
+        header = read_header(rec)
         cols = {n: data[:, j] for j, n in enumerate(header["columns"])}
         assert cols["state"][-1] in (DONE, TRIPPED), i
         assert cols["u_applied_v"][-1] == 0.0, i
+        outcomes["in the loop"] += 1
+    assert outcomes["in the loop"] >= 10, outcomes  # every odd run, and any even one that got there
 
 
 def test_the_matrix_fails_a_row_whose_trip_does_not_make_the_valve_safe(tmp_path: Path,

@@ -15,7 +15,7 @@ import pytest
 
 from ehss_rt.config import load_config
 from ehss_rt.loop import COLUMNS
-from ehss_rt.recorder import read_recording
+from ehss_rt.recorder import read_header, read_recording
 from ehss_rt.runner import run
 from ehss_rt.safety import DONE, RUNNING, TRIPPED
 
@@ -171,6 +171,10 @@ def test_kill_9_mid_run_leaves_a_readable_recording_up_to_the_kill(tmp_path: Pat
     while time.monotonic() < deadline and (not path.exists() or path.stat().st_size < 200_000):
         time.sleep(0.05)
     time.sleep(1.0)
+    # What is on disk just before the kill: all of it must still be there afterwards.
+    header = read_header(path)
+    row_bytes = 8 * len(header["columns"])
+    rows_before_kill = (path.stat().st_size - header["data_offset"]) // row_bytes
     proc.send_signal(signal.SIGKILL)
     killed_at = time.monotonic()
     proc.wait()
@@ -181,12 +185,13 @@ def test_kill_9_mid_run_leaves_a_readable_recording_up_to_the_kill(tmp_path: Pat
         time.sleep(0.3)
     header, data = read_recording(path)
     cycles = data[:, header["columns"].index("cycle")]
-    assert len(cycles) > 1000
     assert np.all(np.diff(cycles) >= 1)  # every row whole and in order
-    # up to the kill: the last recorded cycle is within 100 ms (100 cycles) of the last run
-    # (the loop's last cycle is not known to the test exactly; the t_s grid is)
-    t = data[:, header["columns"].index("t_s")]
-    assert t[-1] > 1.0
+    # Nothing written before the kill is lost, and the writer went on draining the ring after
+    # the loop died (rows published since its last flush: 20 ms at 1 kHz; > 0 unless the
+    # machine stalled the loop for that whole flush interval right before the kill). How
+    # close to the kill the file ends, exactly, is tests/test_recorder.py's SIGKILL test,
+    # whose producer reports every row it publishes.
+    assert len(cycles) >= rows_before_kill > 1000
 
 
 def test_sigterm_stops_with_a_ramp_and_exits_0(tmp_path: Path):

@@ -75,7 +75,7 @@ def real_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
     }
 
 
-def dma_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
+def dma_runs(seconds: float, repeats: int, tmp: Path, cpu: int = -1) -> dict[str, Any]:
     """The bench run (recording on, as a user runs it) with and without the PM QoS request."""
     figures: dict[str, dict[str, list[float]]] = {
         v: {"tet_p50": [], "tet_p99": [], "wake_p50": [], "wake_p99": [], "overruns": []}
@@ -85,6 +85,7 @@ def dma_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
         for held in (True, False):
             cfg = load_config(None, ["loop.clock=real", f"loop.duration_s={seconds}",
                                      f"loop.cpu_dma_latency={'true' if held else 'false'}",
+                                     f"loop.cpu={cpu}",
                                      "loop.overrun_max_consecutive=1000000",
                                      "loop.overrun_max_total=1000000"])
             result = run(cfg, record_path=tmp / f"d{i}{held}.ehrec")
@@ -98,7 +99,8 @@ def dma_runs(seconds: float, repeats: int, tmp: Path) -> dict[str, Any]:
             f["wake_p99"].append(t["wake_latency_us"]["p99"])
             f["overruns"].append(result.stats.overruns)
     med = {v: {k: statistics.median(x) for k, x in f.items()} for v, f in figures.items()}
-    return {"seconds_per_run": seconds, "repeats": repeats, "rt_status_held": status,
+    return {"seconds_per_run": seconds, "repeats": repeats, "loop_cpu": cpu,
+            "rt_status_held": status,
             "median": med, "runs": figures,
             "tet_p99_ratio_held_to_not": med["held"]["tet_p99"] / med["not_held"]["tet_p99"]}
 
@@ -131,6 +133,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--parts", default="virtual,recording,dma,latency")
+    ap.add_argument("--cpu", type=int, default=-1,
+                    help="loop.cpu for the dma part (the writer then runs on the others)")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
     with tempfile.TemporaryDirectory() as d:
@@ -145,7 +149,7 @@ def main() -> None:
         if "recording" in parts:
             out["real_clock_1khz"] = real_runs(args.seconds, args.repeats, tmp)
         if "dma" in parts:
-            out["cpu_dma_latency_bench"] = dma_runs(args.seconds, args.repeats, tmp)
+            out["cpu_dma_latency_bench"] = dma_runs(args.seconds, args.repeats, tmp, args.cpu)
         if "latency" in parts:
             out["cpu_dma_latency_wakeup"] = latency_runs(args.seconds, args.repeats)
         out["load_average_at_end"] = list(os.getloadavg())

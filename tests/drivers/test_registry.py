@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from collections.abc import Iterator
 
 import pytest
 
 from ehss_rt import drivers
+from ehss_rt.schema import Key
 
 PROBE = """
 import sys
@@ -33,8 +35,26 @@ def test_building_a_configs_drivers_imports_only_their_libraries(config: str, al
     assert imported <= allowed, imported
 
 
-def test_every_registered_driver_resolves_to_a_class_with_options():
+def _leaves(schema: dict, prefix: str = "") -> Iterator[tuple[str, object]]:
+    for key, value in schema.items():
+        if isinstance(value, dict):
+            yield from _leaves(value, f"{prefix}{key}.")
+        else:
+            yield f"{prefix}{key}", value
+
+
+def test_every_registered_driver_resolves_to_a_class_with_a_valid_options_schema():
     for role, table in (("sensor", drivers.SENSORS), ("valve", drivers.VALVES)):
         for name in table:
             cls = drivers.load(role, name)
-            assert isinstance(getattr(cls, "OPTIONS", {}), dict), (role, name)
+            # Declared by the class itself or a parent that sets it: no silent {} fallback.
+            options = cls.OPTIONS
+            assert isinstance(options, dict), (role, name)
+            for dotted, key in _leaves(options):
+                assert isinstance(key, Key), (role, name, dotted)
+                assert dotted != "driver", (role, name)  # would shadow the generic key
+                if key.default is None and not key.optional:
+                    continue  # a required key: the config must give it
+                # every default passes its own key's check (type, range, choices)
+                assert key.check(f"{role}.{dotted}", key.default) == key.default, (
+                    role, name, dotted)

@@ -81,26 +81,56 @@ def run_cli_json(*args: str, cwd: Path, timeout: float = 120.0) -> dict[str, Any
     return summary
 
 
-def received_rows(path: Path) -> list[tuple[float, float, int]]:
-    rows = []
-    for line in path.read_text().splitlines():
-        t, v, e = line.split(",")
-        rows.append((float(t), float(v), int(e)))
-    return rows
+_BENCH: dict[float, tuple[Any, Any]] = {}
+
+# The bound on how far a HIL run may stray from the in-process bench, at the same instant
+# after enable: the paper's own tolerance for "the load is where it was sent", the 2 % band of
+# its 0.1 m step (the settling criterion of its Section 6). The I/O path adds quantisation
+# (<= 5 um on every HIL path), a sample up to one period old and timing jitter; none of those
+# may move the load by what the paper would call a different position.
+TRAJECTORY_BAND_M = 0.02 * 0.1
 
 
-_BENCH: dict[str, float] = {}
+def _error_since_enable(recording: Path) -> tuple[Any, Any]:
+    """(t since enable [s], position error [m]) from a recording."""
+    import numpy as np
+
+    from ehss_rt.recorder import read_recording
+
+    header, data = read_recording(recording)
+    col = {name: data[:, i] for i, name in enumerate(header["columns"])}
+    live = np.flatnonzero(~np.isnan(col["reference_m"]))  # no reference before enable
+    assert live.size, f"{recording}: the valve was never enabled"
+    first = int(live[0])
+    t = col["t_s"][first:] - col["t_s"][first]
+    return t, col["position_m"][first:] - col["reference_m"][first:]
 
 
-def bench_final_error(cwd: Path) -> float:
-    """|final error| of the in-process bench run of the same scenario (10 s), computed once
-    per session; the virtual clock gives the same plant and controller, only faster."""
-    if "final" not in _BENCH:
+def bench_error(rate_hz: float, cwd: Path) -> tuple[Any, Any]:
+    """The in-process bench run of the same scenario at ``rate_hz`` (virtual clock: the same
+    plant and controller, only faster), as (t since enable, error); once per rate."""
+    if rate_hz not in _BENCH:
+        path = cwd / f"bench-{rate_hz:g}.ehrec"
         summary = run_cli_json("run", str(CONFIG / "bench-sim.toml"), "--duration", "10",
-                               "--clock", "virtual", "--json", "--no-plot", cwd=cwd)
+                               "--clock", "virtual", "--json", "--no-plot", "--record",
+                               str(path), "--set", f"loop.rate_hz={rate_hz}", cwd=cwd)
         assert summary["trip"] is None
-        _BENCH["final"] = abs(summary["final_error_m"])
-    return _BENCH["final"]
+        _BENCH[rate_hz] = _error_since_enable(path)
+    return _BENCH[rate_hz]
+
+
+def gap_to_bench(recording: Path, rate_hz: float, cwd: Path) -> tuple[float, float, float]:
+    """Largest |e_hil(t) - e_bench(t)| over the instants both runs cover, when it happened,
+    and how far (in s after enable) the HIL run got."""
+    import numpy as np
+
+    t_hil, e_hil = _error_since_enable(recording)
+    t_ref, e_ref = bench_error(rate_hz, cwd)
+    upto = min(t_hil[-1], t_ref[-1])
+    keep = t_hil <= upto
+    gap = np.abs(e_hil[keep] - np.interp(t_hil[keep], t_ref, e_ref))
+    worst = int(np.argmax(gap))
+    return float(gap[worst]), float(t_hil[keep][worst]), float(t_hil[-1])
 
 
 # Trips that say the machine stalled (every process on it), not that the I/O path failed: a
@@ -108,13 +138,16 @@ def bench_final_error(cwd: Path) -> float:
 ENVIRONMENT_TRIPS = ("sensor_stale", "overrun")
 
 
-def closed_loop_run(config: str, received: Path, cwd: Path) -> dict[str, Any]:
-    """``ehss-rt run CONFIG --duration 10 --json`` with the server logging what it received;
-    run once more if the first run's trip was a machine stall (reported in the result)."""
+def closed_loop_run(config: str, received: Path, cwd: Path,
+                    record: Path | None = None) -> dict[str, Any]:
+    """``ehss-rt run CONFIG --duration 10 --json`` with the server logging what it received
+    (and the loop recording to ``record``); run once more if the first run's trip was a
+    machine stall (reported in the result)."""
     args = ("run", str(CONFIG / config), "--duration", "10", "--json", "--no-plot", "--set",
             f'hil.args=["--received", "{received}"]',
             "--set", "loop.overrun_max_consecutive=1000000",
-            "--set", "loop.overrun_max_total=1000000")
+            "--set", "loop.overrun_max_total=1000000",
+            *(("--record", str(record)) if record is not None else ()))
     summary = run_cli_json(*args, cwd=cwd)
     trip = summary["trip"]
     if trip is not None and trip["kind"] in ENVIRONMENT_TRIPS:
@@ -123,3 +156,23 @@ def closed_loop_run(config: str, received: Path, cwd: Path) -> dict[str, Any]:
         summary = run_cli_json(*args, cwd=cwd)
         summary["_retried_after"] = first
     return summary
+
+
+def follows_the_bench(config: str, cwd: Path) -> tuple[dict[str, Any], Path]:
+    """The closed loop through ``ehss-rt run CONFIG`` must track the in-process bench to
+    within TRAJECTORY_BAND_M at every matching instant of its 10 s. A run that strayed while
+    the machine stalled (skipped periods) is run once more, and says so."""
+    rate_hz = load_config(CONFIG / config)["loop"]["rate_hz"]
+    for attempt in (1, 2):
+        rx, rec = cwd / f"rx{attempt}.csv", cwd / f"run{attempt}.ehrec"
+        summary = closed_loop_run(config, rx, cwd, record=rec)
+        assert summary["trip"] is None, summary["trip"]
+        assert summary["_returncode"] == 0
+        gap, at_s, covered_s = gap_to_bench(rec, rate_hz, cwd)
+        # The run covered the 10 s less start-up (the sensor gate, 10 cycles) and the tail.
+        assert covered_s > 9.0, covered_s
+        if gap <= TRAJECTORY_BAND_M or summary["skipped"] == 0 or attempt == 2:
+            break
+    assert gap <= TRAJECTORY_BAND_M, (f"{gap * 1e3:.2f} mm from the bench at t = {at_s:.2f} s "
+                                      f"(skipped {summary['skipped']}, attempt {attempt})")
+    return summary, rx

@@ -14,14 +14,13 @@ from ehss_rt.drivers.base import FAULT, OK
 from pty_hil import (
     CONFIG,
     REASONS,
-    bench_final_error,
-    closed_loop_run,
+    follows_the_bench,
     plant_server,
     read_until,
-    received_rows,
     sensor_of,
     transport_of,
 )
+from received_csv import read_received
 
 from ehss_rt.config import load_config
 from ehss_rt.hil.can_server import CanRig
@@ -65,11 +64,11 @@ def test_drivers_against_the_server(sets: tuple[str, ...], tmp_path: Path) -> No
                 time.sleep(0.05)
             finally:
                 ao.close()
-        rows = received_rows(rx)
+        rows = read_received(rx)
     # every RPDO arrived: the centre + disable of the transport's first frames, the enable,
     # the writes and the final disable, in order
-    assert rows[-1][2] == 0
-    volts = [r[1] for r in rows if r[2] == 1]
+    assert not rows[-1].enabled
+    volts = [r.volts for r in rows if r.enabled]
     assert volts[-len(sent):] == pytest.approx(sent, abs=1e-3)
 
 
@@ -127,13 +126,11 @@ def test_module_rpdo_deadline_centres_and_disables() -> None:
     assert not plant.sim.enabled and plant.sim.command_v == 0.0
 
 
-def test_closed_loop_settles_like_the_bench(tmp_path: Path) -> None:
-    rx = tmp_path / "rx.csv"
-    summary = closed_loop_run("hil-can.toml", rx, tmp_path)
-    assert summary["trip"] is None, summary["trip"]
-    assert summary["_returncode"] == 0
-    assert abs(summary["final_error_m"]) <= 2.0 * bench_final_error(tmp_path)
-    rows = received_rows(rx)
-    assert len(rows) > 5000  # ~ one RPDO per cycle
-    assert any(r[2] == 1 for r in rows)
-    assert rows[-1][1] == 0.0 and rows[-1][2] == 0  # the run ended with the valve safe
+def test_closed_loop_follows_the_bench(tmp_path: Path) -> None:
+    summary, rx = follows_the_bench("hil-can.toml", tmp_path)
+    rows = read_received(rx)
+    # one RPDO per cycle: half the 10 000 cycles of 10 s at 1 kHz leaves room for a
+    # stalled machine's skipped periods
+    assert len(rows) > 5000
+    assert any(abs(r.volts) > 0.1 for r in rows if r.enabled)  # it did drive the valve
+    assert rows[-1].volts == 0.0 and not rows[-1].enabled  # the run ended with the valve safe

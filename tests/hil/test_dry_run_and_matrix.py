@@ -1,22 +1,24 @@
 """Across the process boundary: a dry run sends nothing but 0 V, disabled; the fault matrix
-passes on every HIL path."""
+passes on every HIL path, judged row by row here rather than by the matrix's own verdict."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
+from received_csv import read_received
+
+from ehss_rt.faults import KINDS
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 
-
-def _received(path: Path) -> list[tuple[float, float, bool]]:
-    rows = []
-    for line in path.read_text().splitlines():
-        t, v, en = line.split(",")
-        rows.append((float(t), float(v), en.strip().lower() in ("1", "true")))
-    return rows
+# The exit code of each trip, from the README's trip table (not from the code's mapping).
+EXIT_CODES = {"position_limit": 3, "velocity_limit": 3, "not_finite": 3, "sensor_fault": 4,
+              "sensor_stale": 4, "sensor_frozen": 4, "valve_fault": 5, "overrun": 6,
+              "estop": 7}
+HIL_PATHS = ("modbus-tcp", "serial", "can")
 
 
 @pytest.mark.parametrize("config", ["hil-modbus-tcp.toml", "hil-serial.toml", "hil-can.toml"])
@@ -29,15 +31,34 @@ def test_a_dry_run_never_sends_a_non_zero_reference(cli, tmp_path: Path, config:
     assert proc.returncode == 0, proc.stderr[-2000:]
     summary = json.loads(proc.stdout)
     assert summary["dry_run"] is True and summary["cycles_live"] > 0  # the controller ran
-    rows = _received(rx)
+    rows = read_received(rx)
     assert rows, "the valve transport wrote nothing at all (it must centre at open)"
-    assert all(v == 0.0 and not enabled for _, v, enabled in rows), rows[:10]
+    assert all(r.volts == 0.0 and not r.enabled for r in rows), rows[:10]
 
 
 def test_fault_matrix_passes_on_every_hil_path(cli):
-    proc = cli("faults", "--paths", "modbus-tcp,serial,can", "--json", timeout=600)
+    proc = cli("faults", "--paths", ",".join(HIL_PATHS), "--json", timeout=600)
     rows = json.loads(proc.stdout)
-    failed = [r for r in rows if not r["pass"]]
-    assert not failed, failed
+    # Every path ran: all the fault kinds, less the one a path cannot carry (a 4-20 mA
+    # current out of range needs an analogue input: the serial ADC has one, Modbus TCP's
+    # register and CANopen's position object do not).
+    for path in HIL_PATHS:
+        kinds = {r["fault"] for r in rows if r["path"] == path}
+        missing = set(KINDS) - kinds
+        assert missing <= ({"current_out_of_range"} if path != "serial" else set()), (path,
+                                                                                     missing)
+    for r in rows:
+        case = (r["path"], r["fault"])
+        assert "error" not in r, (case, r.get("error"))
+        assert r["trip"] in r["expected_trip"].split("|"), (case, r)
+        assert r["exit_code"] == EXIT_CODES[r["trip"]], (case, r)
+        assert r["recording_intact"], case  # nothing recorded is lost
+        assert r["valve_safe_within_one_cycle"], (case, r)
+        assert r["valve_volts_after_trip"] == 0.0, (case, r)
+        assert 0 <= r["detected_after_cycles"] <= r["detection_limit_cycles"], (case, r)
+        # The plant server's own log (the peer, not the driver): what the valve was left at.
+        final = r.get("server_final_volts")
+        assert final is None or final == 0.0, (case, final)
+        assert r["pass"], case  # and the matrix agrees
     assert proc.returncode == 0
-    assert {r["path"] for r in rows} == {"modbus-tcp", "serial", "can"}
+    assert not any(math.isnan(r["valve_volts_after_trip"]) for r in rows)

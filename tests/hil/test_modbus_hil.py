@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pty_hil import follows_the_bench
+from received_csv import read_received
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 Cli = Callable[..., subprocess.CompletedProcess[str]]
@@ -28,51 +30,23 @@ def _summary(proc: subprocess.CompletedProcess[str]) -> dict[str, Any]:
     return json.loads(lines[-1])
 
 
-def _received(path: Path) -> list[tuple[float, float, bool]]:
-    rows = []
-    for line in path.read_text().splitlines():
-        t, v, en = line.split(",")
-        rows.append((float(t), float(v), en.strip() == "1"))
-    return rows
-
-
-def _in_process_final_error(cli: Cli, rate_hz: float) -> float:
-    """The bench scenario on the in-process plant at the HIL config's rate (virtual clock)."""
-    proc = cli("run", str(CONFIG / "bench-sim.toml"), "--duration", "10", "--clock",
-               "virtual", "--json", "--no-plot", "--set", f"loop.rate_hz={rate_hz}",
-               check=True)
-    return abs(_summary(proc)["final_error_m"])
-
-
 @pytest.mark.parametrize("mode", ["tcp", "rtu"])
-def test_closed_loop_settles_like_the_bench(mode: str, cli: Cli, tmp_path: Path) -> None:
+def test_closed_loop_follows_the_bench(mode: str, tmp_path: Path) -> None:
     config = CONFIG / f"hil-modbus-{mode}.toml"
     # (the files as written: the test compares scenarios, the CLI does the validating)
     cfg = tomllib.loads(config.read_text())
     bench = tomllib.loads((CONFIG / "bench-sim.toml").read_text())
     for section in ("plant", "disturbance", "reference", "controller"):
         assert cfg[section] == bench[section], section  # the bench's scenario, rate aside
-    reference = _in_process_final_error(cli, cfg["loop"]["rate_hz"])
+    _, rx = follows_the_bench(config.name, tmp_path)  # its 10 s within 2 mm of the bench's
 
-    rx = tmp_path / "received.csv"
-    proc = cli("run", str(config), "--duration", "10", "--json", "--no-plot",
-               "--set", f'hil.args=["--received", "{rx}"]', *LENIENT_OVERRUNS, timeout=120.0)
-    summary = _summary(proc)
-    assert summary["trip"] is None, summary["trip"]
-    assert proc.returncode == 0, proc.stderr
-    assert summary["cycles"] > 0.9 * summary["cycles_expected"]
-    final = abs(summary["final_error_m"])
-    assert final <= 2.0 * reference, (final, reference)
-    # the step was followed: the load moved most of the way towards the 0.1 m step
-    assert final < 0.5 * cfg["reference"]["amplitude_m"]
-
-    rows = _received(rx)
+    rows = read_received(rx)
+    # One LSB of the AO's 16-bit register over +-10 V, 1 % for the float formatting.
     lsb = 20.0 / 65535 * 1.01
-    first_enable = next(i for i, r in enumerate(rows) if r[2])
-    assert all(abs(v) <= lsb for _, v, _ in rows[:first_enable + 1])  # centre before enable
-    assert any(abs(v) > 0.1 for _, v, en in rows if en)  # it did drive the valve
-    last = rows[-1]
-    assert abs(last[1]) <= lsb and last[2] is False  # 0 V and disabled at the end
+    first_enable = next(i for i, r in enumerate(rows) if r.enabled)
+    assert all(abs(r.volts) <= lsb for r in rows[:first_enable + 1])  # centre before enable
+    assert any(abs(r.volts) > 0.1 for r in rows if r.enabled)  # it did drive the valve
+    assert abs(rows[-1].volts) <= lsb and not rows[-1].enabled  # 0 V and disabled at the end
 
 
 def test_line_cut_trips_and_the_module_centres_the_valve(cli: Cli, tmp_path: Path) -> None:
@@ -93,6 +67,6 @@ def test_line_cut_trips_and_the_module_centres_the_valve(cli: Cli, tmp_path: Pat
     assert summary["trip"]["kind"] in ("sensor_fault", "valve_fault"), summary["trip"]
     assert "timeout" in summary["trip"]["detail"]
     assert proc.returncode == {"sensor_fault": 4, "valve_fault": 5}[summary["trip"]["kind"]]
-    rows = _received(rx)
-    assert any(abs(v) > 0.1 for _, v, en in rows if en)
-    assert rows[-1][1] == 0.0 and rows[-1][2] is False  # the watchdog's safe state
+    rows = read_received(rx)
+    assert any(abs(r.volts) > 0.1 for r in rows if r.enabled)
+    assert rows[-1].volts == 0.0 and not rows[-1].enabled  # the watchdog's safe state

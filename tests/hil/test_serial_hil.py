@@ -11,14 +11,13 @@ from ehss_rt.drivers import serial_codec as codec
 from ehss_rt.drivers.base import FAULT, OK
 from pty_hil import (
     CONFIG,
-    bench_final_error,
-    closed_loop_run,
+    follows_the_bench,
     plant_server,
     read_until,
-    received_rows,
     sensor_of,
     transport_of,
 )
+from received_csv import read_received
 
 from ehss_rt.config import load_config
 from ehss_rt.hil.core import RealTimePlant
@@ -58,15 +57,15 @@ def test_drivers_against_the_server(sets: tuple[str, ...], tmp_path: Path) -> No
                 time.sleep(0.05)
             finally:
                 dac.close()
-        rows = received_rows(rx)
+        rows = read_received(rx)
         # every DAC frame the transport sent arrived: the enable, the writes, the disable --
         # then, the frames having stopped, the board's watchdog may have logged its 0 V / off
         if len(rows) == i[0] + 3:
-            assert rows[-1][1:] == (0.0, 0)
+            assert rows[-1].volts == 0.0 and not rows[-1].enabled
             rows = rows[:-1]
         assert len(rows) == i[0] + 2
-        assert rows[0][2] == 1 and rows[-1][2] == 0
-        assert [r[1] for r in rows[1:-1]] == pytest.approx(
+        assert rows[0].enabled and not rows[-1].enabled
+        assert [r.volts for r in rows[1:-1]] == pytest.approx(
             [volts[k % len(volts)] for k in range(i[0])], abs=1e-3)
 
 
@@ -89,16 +88,14 @@ def test_server_faults(kind: str, reason: str) -> None:
                 assert sensor.read().status == FAULT or kind == "garbage"
 
 
-def test_closed_loop_settles_like_the_bench(tmp_path: Path) -> None:
-    rx = tmp_path / "rx.csv"
-    summary = closed_loop_run("hil-serial.toml", rx, tmp_path)
-    assert summary["trip"] is None, summary["trip"]
-    assert summary["_returncode"] == 0
-    assert abs(summary["final_error_m"]) <= 2.0 * bench_final_error(tmp_path)
-    rows = received_rows(rx)
-    assert len(rows) > 5000  # ~ one DAC frame per cycle
-    assert any(r[2] == 1 for r in rows)
-    assert rows[-1][1] == 0.0 and rows[-1][2] == 0  # the run ended with the valve safe
+def test_closed_loop_follows_the_bench(tmp_path: Path) -> None:
+    summary, rx = follows_the_bench("hil-serial.toml", tmp_path)
+    rows = read_received(rx)
+    # one DAC frame per cycle: half the 10 000 cycles of 10 s at 1 kHz leaves room for a
+    # stalled machine's skipped periods
+    assert len(rows) > 5000
+    assert any(abs(r.volts) > 0.1 for r in rows if r.enabled)  # it did drive the valve
+    assert rows[-1].volts == 0.0 and not rows[-1].enabled  # the run ended with the valve safe
 
 
 # -- the board's own comm watchdog (server logic, in-process) ---------------------------------
