@@ -1,8 +1,9 @@
 """Real-time process setup (best effort) and the two loop clocks.
 
-Each setup step reports whether it was obtained, and why not: on a lab PC without an RT
-kernel or without CAP_SYS_NICE the loop still runs, and the recording header says what it ran
-with. :func:`restore` undoes every step.
+The steps: hold /dev/cpu_dma_latency at 0 (no deep C-states while the run lasts), SCHED_FIFO,
+CPU affinity, mlockall, gc freeze. Each step reports whether it was obtained, and why not: on
+a lab PC without an RT kernel or without CAP_SYS_NICE / root the loop still runs, and the
+recording header says what it ran with. :func:`restore` undoes every step.
 """
 
 from __future__ import annotations
