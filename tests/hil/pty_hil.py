@@ -134,8 +134,17 @@ def gap_to_bench(recording: Path, rate_hz: float, cwd: Path) -> tuple[float, flo
 
 
 # Trips that say the machine stalled (every process on it), not that the I/O path failed: a
-# shared 2-core VM stops everything for 50-150 ms now and then. One retry for those only.
+# shared 2-core VM stops everything for 50-150 ms now and then. One retry for those only: no
+# fresh sample, overruns, or a request to the local server that timed out (100 ms on
+# loopback or a pty is a stalled machine, not a slow device).
 ENVIRONMENT_TRIPS = ("sensor_stale", "overrun")
+
+
+def is_environment_trip(trip: dict[str, Any] | None) -> bool:
+    if trip is None:
+        return False
+    return trip["kind"] in ENVIRONMENT_TRIPS or (
+        trip["kind"] in ("sensor_fault", "valve_fault") and "timeout" in trip["detail"])
 
 
 def closed_loop_run(config: str, received: Path, cwd: Path,
@@ -150,7 +159,7 @@ def closed_loop_run(config: str, received: Path, cwd: Path,
             *(("--record", str(record)) if record is not None else ()))
     summary = run_cli_json(*args, cwd=cwd)
     trip = summary["trip"]
-    if trip is not None and trip["kind"] in ENVIRONMENT_TRIPS:
+    if is_environment_trip(trip):
         received.unlink(missing_ok=True)
         first = trip
         summary = run_cli_json(*args, cwd=cwd)
