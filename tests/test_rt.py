@@ -19,6 +19,8 @@ from ehss_rt.runner import run
 from ehss_rt.status import pin_away, start_status_process
 
 DEVICE = "/dev/cpu_dma_latency"
+# A loaded machine's overruns must not end these runs before the probe has looked.
+LENIENT = ("loop.overrun_max_consecutive=1000000", "loop.overrun_max_total=1000000")
 TWO_CPUS = pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs")
 
 
@@ -80,7 +82,7 @@ def _held_during_run(cfg: dict, path: str) -> tuple[list[bool], dict]:
     seen: list[bool] = []
 
     def probe(k: int) -> None:  # inside the cycle: is the request held right now?
-        if k in (5, 50):
+        if k % 10 == 5:  # every tenth cycle (a stalled machine may skip some numbers)
             seen.append(bool(_fds_on(path)))
 
     result = run(cfg, work_injector=probe)
@@ -89,9 +91,9 @@ def _held_during_run(cfg: dict, path: str) -> tuple[list[bool], dict]:
 
 def test_a_real_clock_run_holds_the_request_for_the_run_and_releases_it(fake_device: Path):
     cfg = load_config(None, ["loop.clock=real", "loop.duration_s=0.1", "loop.priority=0",
-                             "loop.mlockall=false", "record.enabled=false"])
+                             "loop.mlockall=false", "record.enabled=false", *LENIENT])
     seen, status = _held_during_run(cfg, str(fake_device))
-    assert seen == [True, True]
+    assert len(seen) >= 3 and all(seen), seen
     assert status["cpu_dma_latency"].startswith("ok")
     assert _fds_on(str(fake_device)) == []
 
@@ -99,13 +101,15 @@ def test_a_real_clock_run_holds_the_request_for_the_run_and_releases_it(fake_dev
 def test_the_key_switches_it_off_and_the_virtual_clock_never_asks(fake_device: Path):
     off = load_config(None, ["loop.clock=real", "loop.duration_s=0.1", "loop.priority=0",
                              "loop.mlockall=false", "record.enabled=false",
-                             "loop.cpu_dma_latency=false"])
+                             "loop.cpu_dma_latency=false", *LENIENT])
     seen, status = _held_during_run(off, str(fake_device))
-    assert seen == [False, False] and status["cpu_dma_latency"] == "not requested"
+    assert len(seen) >= 3 and not any(seen), seen
+    assert status["cpu_dma_latency"] == "not requested"
     virtual = load_config(None, ["loop.clock=virtual", "loop.duration_s=0.1",
                                  "record.enabled=false"])
     seen, status = _held_during_run(virtual, str(fake_device))
-    assert seen == [False, False] and status["cpu_dma_latency"] == "not requested"
+    assert len(seen) >= 3 and not any(seen), seen
+    assert status["cpu_dma_latency"] == "not requested"
 
 
 @pytest.mark.skipif(not os.access(DEVICE, os.W_OK), reason="needs write access to " + DEVICE)
