@@ -184,3 +184,15 @@ def test_the_recorder_writer_runs_off_the_loops_cpu(tmp_path: Path):
             rec.close()
     finally:
         os.sched_setaffinity(0, saved)
+
+
+def test_latency_command_holds_the_request_unless_told_not_to(cli):
+    import json
+
+    held = json.loads(cli("latency", "--seconds", "0.2", "--priority", "0", "--json",
+                          check=True).stdout)
+    # Asked for: obtained, or the reason it was not (never silently skipped).
+    assert held["rt_status"]["cpu_dma_latency"].startswith(("ok", "not obtained")), held
+    off = json.loads(cli("latency", "--seconds", "0.2", "--priority", "0", "--json",
+                         "--no-cpu-dma-latency", check=True).stdout)
+    assert off["rt_status"]["cpu_dma_latency"] == "not requested"
