@@ -15,7 +15,7 @@ import importlib
 import math
 from typing import Any, ClassVar, Protocol, runtime_checkable
 
-from ehss_rt.drivers.base import ESTOP_REASON, Driver
+from ehss_rt.drivers.base import ESTOP_REASON, Driver, raised_reason
 
 from ehss_rt.schema import ConfigError, Key
 
@@ -152,6 +152,8 @@ class AtosDhzoValve(Driver):
         self._mismatch = 0
         self._cycle = 0
         self._opened = False
+        self._last_safe_confirmed = True  # nothing energised yet
+        self._safe_held = False  # confirmed centred + disabled, and not enabled since
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -163,6 +165,7 @@ class AtosDhzoValve(Driver):
         self.command_v = 0.0
         self._mismatch = 0
         self._cycle = 0
+        self._last_safe_confirmed = True
         self.transport.open()
         self._opened = True
         try:
@@ -172,6 +175,7 @@ class AtosDhzoValve(Driver):
                 raise ConnectionError(f"valve: cannot write centre: {self.transport.fault}")
             if not self.transport.set_enable(False):
                 raise ConnectionError(f"valve: cannot disable: {self.transport.fault}")
+            self._safe_held = True
             if self.fault_every and self.transport.read_fault():
                 raise RuntimeError("valve: the valve's fault output is active")
             if self.estop_every and self._read_estop is not None and self._read_estop():
@@ -192,20 +196,37 @@ class AtosDhzoValve(Driver):
             except Exception:  # noqa: BLE001 - closing must not raise
                 pass
 
-    def safe(self) -> None:
-        """Centre, then disable -- each attempted even if the other fails; never raises."""
+    def safe(self) -> bool:
+        """Centre, then disable -- each attempted even if the other fails; never raises.
+
+        True when the transport confirmed both. Otherwise False, with ``safe_reason`` saying
+        which was refused and why (the driver's guard adds it to ``fault``): the valve may
+        still be live, and only the hardware e-stop is certain. Once closed, the answer of
+        the last attempt stands (close() makes one before it lets go of the link).
+        """
         self.enabled = False
         self.command_v = 0.0
         if not self._opened:
-            return
-        try:
-            self.transport.write_volts(self.centre_v)
-        except Exception:  # noqa: BLE001 - a transport bug must not stop the disable
-            pass
-        try:
-            self.transport.set_enable(False)
-        except Exception:  # noqa: BLE001
-            pass
+            return self._last_safe_confirmed
+        transport = self.transport
+        refused: list[str] = []
+        for what, action in (("centre write", lambda: transport.write_volts(self.centre_v)),
+                             ("disable", lambda: transport.set_enable(False))):
+            try:
+                if not action():
+                    refused.append(f"{what} refused: {transport.fault or 'no reason given'}")
+            except Exception as exc:  # noqa: BLE001 - a transport bug must not stop the other
+                refused.append(f"{what} failed: {raised_reason(exc, type(transport).__name__)}")
+        if refused and self._safe_held:
+            # Confirmed centred and disabled before, and not enabled since (every write
+            # while disabled sends centre): the valve is as we last confirmed it, so the
+            # refusal (a link lost after the trip, say) does not make it unconfirmed.
+            return True
+        self._last_safe_confirmed = self._safe_held = not refused
+        if refused:
+            self.safe_reason = "; ".join(refused)
+            return False
+        return True
 
     def enable(self) -> None:
         if self.fault is not None or not self._opened:
@@ -227,6 +248,7 @@ class AtosDhzoValve(Driver):
         if not self.transport.write_volts(self.centre_v):
             self._trip(f"write failed: {self.transport.fault}")
             return
+        self._safe_held = False  # from the enable request on, the valve may be live
         if not self.transport.set_enable(True):
             self._trip(f"enable failed: {self.transport.fault}")
             return

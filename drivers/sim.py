@@ -93,6 +93,7 @@ class SimPlant(Driver):
         self.sim.enabled = False
         self.sim.command_v = 0.0  # an amplifier switched off forgets its reference
 
-    def safe(self) -> None:
+    def safe(self) -> bool:
         self.sim.command_v = 0.0
         self.sim.enabled = False
+        return True  # in-process: always done

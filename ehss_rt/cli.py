@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ehss_rt.config import ConfigError, load_config
+from ehss_rt.safety import EXIT_DRIVER_ERROR, EXIT_VALVE_NOT_SAFE
 
 EXIT_CONFIG = 2
 
@@ -137,6 +138,15 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         title = "dry run (valve held safe)" if dry_run else "run"
         print(f"ehss-rt {title}: {cfg['_source']}")
         print(format_summary(summary))
+    return _exit_code(result)
+
+
+def _exit_code(result: Any) -> int:
+    """A valve not confirmed safe outranks everything: the operator must act on it."""
+    if not result.valve_safe_confirmed:
+        print(f"ehss-rt: WARNING: the valve was NOT confirmed safe ({result.valve_safe_reason})"
+              ": it may still be live. Use the hardware e-stop.", file=sys.stderr)
+        return EXIT_VALVE_NOT_SAFE
     if result.trip:
         return int(result.trip["exit_code"])
     return 0
@@ -299,6 +309,15 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    except Exception as exc:
+        from ehss_rt.runner import DriverSetupError
+
+        if not isinstance(exc, DriverSetupError):
+            raise
+        # The traceback is in the log (logged where it was caught); one line here.
+        print(f"ehss-rt: error: {exc} (not a config error; the traceback is in the log above)",
+              file=sys.stderr)
+        return EXIT_DRIVER_ERROR
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # `ehss-rt ... | head`: the reader left; not an error of ours

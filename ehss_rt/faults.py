@@ -24,7 +24,7 @@ from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 
 SENSOR_KINDS = ("dropout", "freeze", "spike", "nan", "current_out_of_range", "noise_burst",
                 "latency", "disconnect")
-VALVE_KINDS = ("valve_write_failure",)
+VALVE_KINDS = ("valve_write_failure", "safe_refused")
 LOOP_KINDS = ("overrun_storm",)
 KINDS = SENSOR_KINDS + VALVE_KINDS + LOOP_KINDS
 TRIGGER = "trigger"  # internal: tell a HIL server to misbehave now
@@ -41,8 +41,18 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     "latency": ("overrun",),
     "disconnect": ("sensor_fault", "valve_fault"),
     "valve_write_failure": ("valve_fault",),
+    # The I/O module refuses every write: the command, then the centring and the disable.
+    # On the wrapper the valve write fails first; behind a Modbus server answering every
+    # request with an exception, the sensor's read meets it first.
+    "safe_refused": ("valve_fault", "sensor_fault"),
     "overrun_storm": ("overrun",),
 }
+# Faults after which the valve cannot be confirmed safe: the run must say so, with its own
+# exit code, whatever tripped (docs/safety-contract.md). A device that dies (a server's
+# "disconnect") takes the valve's link with it: nothing can confirm the centring either.
+EXPECTED_EXIT: dict[str, int] = {"safe_refused": 8}
+EXPECTED_EXIT_BY_SERVER: dict[str, int] = {"disconnect": 8}
+REFUSED_SAFE_REASON = "injected: the module refuses the centre write and the disable"
 
 # NAMUR NE43: a 4-20 mA signal at or below 3.6 mA is a failure (a broken wire reads ~0..2 mA).
 NE43_LOW_MA = 3.6
@@ -194,23 +204,39 @@ class FaultyValve(Driver):
             self.writes_after_safe += 1
         for spec in self.specs:
             if spec.active(t_s):
-                self.fault = "injected write failure"
+                self.fault = ("injected write failure" if spec.kind == "valve_write_failure"
+                              else "injected: the module refuses every write")
                 return False
         ok = self.inner.write(volts)
         self.fault = self.inner.fault
         return bool(ok)
 
+    def _refusing(self) -> bool:
+        t_s = self.clock.t_s if self.clock is not None else self.writes * self.period_s
+        return any(s.kind == "safe_refused" and s.active(t_s) for s in self.specs)
+
     def enable(self) -> None:
+        if self._refusing():
+            self.fault = "injected: the module refuses every write"
+            return
         self.inner.enable()
+        self.fault = getattr(self.inner, "fault", None)
 
     def disable(self) -> None:
         self.inner.disable()
 
-    def safe(self) -> None:
-        self.inner.safe()
+    def safe(self) -> bool:
+        if self._refusing():  # the module takes nothing: the valve stays as it was
+            confirmed = False
+            self.safe_reason = REFUSED_SAFE_REASON
+        else:
+            confirmed = self.inner.safe() is not False
+            if not confirmed:
+                self.safe_reason = getattr(self.inner, "safe_reason", None)
         if self.first_safe_reads is None:
             self.first_safe_reads = self.clock.cycle if self.clock is not None else self.writes
             self.after_safe = valve_state(self.inner)
+        return confirmed
 
 
 def valve_state(valve: Any) -> tuple[float, bool | None]:
@@ -263,6 +289,7 @@ SERVER_FAULTS = {
     ("serial", "disconnect"): "exit",
     ("can", "disconnect"): "exit",
     ("serial", "current_out_of_range"): "ne43",
+    ("modbus-tcp", "safe_refused"): "exception",  # every request answered with exception 4
 }
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
@@ -282,7 +309,7 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
     from ehss_rt.config import load_config
     from ehss_rt.recorder import read_recording
     from ehss_rt.runner import run
-    from ehss_rt.safety import TRIP_EXIT_CODES
+    from ehss_rt.safety import EXIT_VALVE_NOT_SAFE, TRIP_EXIT_CODES
 
     sets = [f"loop.duration_s={RUN_S}", "loop.clock=real", "record.enabled=true",
             "safety.frozen_cycles=50", "safety.tail_s=0.2", "loop.overrun_startup_cycles=20"]
@@ -335,7 +362,11 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
     valve = holder.get("valve")
     row["trip"] = trip["kind"] if trip else None
     row["expected_trip"] = "|".join(expected)
-    row["exit_code"] = trip["exit_code"] if trip else 0
+    row["exit_code"] = (EXIT_VALVE_NOT_SAFE if not result.valve_safe_confirmed
+                        else trip["exit_code"] if trip else 0)
+    row["valve_safe_confirmed"] = result.valve_safe_confirmed
+    row["valve_safe_reason"] = result.valve_safe_reason
+    row["driver_errors"] = result.driver_errors
     row["recording_intact"] = result.rows_recorded == result.stats.cycles
     row["detected_after_cycles"] = None
     row["valve_safe_within_one_cycle"] = False
@@ -360,10 +391,21 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
             row["server_final_volts"] = server_final
             if server_final != 0.0:
                 row["valve_volts_after_trip"] = server_final
+    refused = kind in EXPECTED_EXIT
+    expected_exit = EXPECTED_EXIT.get(kind) or (
+        EXPECTED_EXIT_BY_SERVER.get(kind) if server_fault else None)
+    if refused:
+        # Software cannot centre a valve whose module refuses: the row is judged on the
+        # truth of the report -- safe() asked in the trip's cycle, the trip and the run both
+        # saying "not confirmed", the exit code that sends the operator to the e-stop.
+        row["valve_safe_reported"] = bool(
+            trip and trip.get("valve_safe_confirmed") is False and trip.get("valve_safe_reason")
+            and not result.valve_safe_confirmed)
     row["pass"] = bool(
-        trip and row["trip"] in expected and row["exit_code"] == TRIP_EXIT_CODES[row["trip"]]
+        trip and row["trip"] in expected
+        and row["exit_code"] == (expected_exit or TRIP_EXIT_CODES.get(row["trip"] or ""))
         and row["valve_safe_within_one_cycle"] and row["recording_intact"]
-        and row["valve_volts_after_trip"] == 0.0
+        and (row["valve_safe_reported"] if refused else row["valve_volts_after_trip"] == 0.0)
         and row["detected_after_cycles"] is not None
         and 0 <= row["detected_after_cycles"] <= limit)
     return row

@@ -17,6 +17,20 @@ import structlog
 _configured = False
 
 
+class _Renderer:
+    """key=value on one line; a traceback (``exc_info=``) follows it as written, not as one
+    escaped string."""
+
+    def __init__(self) -> None:
+        self.kv = structlog.processors.KeyValueRenderer(
+            key_order=["timestamp", "level", "event"], sort_keys=False)
+
+    def __call__(self, logger: Any, name: str, event_dict: dict[str, Any]) -> str:
+        tb = event_dict.pop("exception", None)
+        line = self.kv(logger, name, event_dict)
+        return line if tb is None else f"{line}\n{tb.rstrip()}"
+
+
 def configure(level: str | None = None) -> None:
     """(Re)configure; ``level`` None takes ``EHSS_RT_LOG``."""
     global _configured
@@ -25,8 +39,8 @@ def configure(level: str | None = None) -> None:
         processors=[
             structlog.processors.add_log_level,
             structlog.processors.TimeStamper(fmt="iso", utc=True),
-            structlog.processors.KeyValueRenderer(
-                key_order=["timestamp", "level", "event"], sort_keys=False),
+            structlog.processors.format_exc_info,
+            _Renderer(),
         ],
         wrapper_class=structlog.make_filtering_bound_logger(
             getattr(logging, name, logging.WARNING)),

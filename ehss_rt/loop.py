@@ -5,9 +5,16 @@ code runs on the real clock (absolute deadlines) and on the virtual clock (no sl
 deterministic), so a simulation is this loop, not a separate runner.
 
 Timing per cycle: wake-up latency (woken - deadline), each phase's time, and the task
-execution time TET (wake to end of record). A cycle that ends after the next deadline is an
-overrun; when more than one deadline has passed, the missed periods are skipped (counted) and
-the loop stays on its time grid.
+execution time TET. TET is the cost of one whole cycle: from wake-up to the end of the write,
+plus the time the *previous* cycle took to record (a row cannot hold the time taken to store
+itself, so the ``record_us`` column, and the record part of ``tet_us``, are the previous
+cycle's). A cycle whose write ends after the next deadline is an overrun; when more than one
+deadline has passed, the missed periods are skipped (counted) and the loop stays on its time
+grid.
+
+After ``run()``, ``periods_elapsed`` is the number of periods the run covered: the cycles run
+plus the periods skipped (``n_cycles`` is the number planned; a trip or a stop ends a run
+early).
 """
 
 from __future__ import annotations
@@ -147,6 +154,7 @@ class Loop:
         self.stop_baseline = stop_baseline  # stops counted before this run are not its own
         self.stats = LoopStats()
         self.t_enable_s = 0.0
+        self.periods_elapsed = 0  # set by run(): cycles run + periods skipped
 
     def run(self) -> LoopStats:
         clock, sensor, valve, ctrl = self.clock, self.sensor, self.valve, self.controller
@@ -157,7 +165,7 @@ class Loop:
         perf = time.perf_counter_ns
         period, dt, n_cycles = self.period_ns, self.dt_s, self.n_cycles
         signals_seen = self.stop_baseline
-        record_us = 0.0
+        record_us = 0.0  # the previous cycle's record time (see the module's docstring)
         wall0 = time.perf_counter()
         start = clock.now_ns() + period
         k = 0
@@ -207,7 +215,7 @@ class Loop:
             record_us = (perf() - t4) * 1e-3
             k += 1
         self.stats.wall_s = time.perf_counter() - wall0
-        self.cycles_expected = k
+        self.periods_elapsed = k
         return self.stats
 
     def _on_enable(self, t_s: float, position_m: float) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 
 from ehss_rt import drivers, rt
 from ehss_rt.config import ConfigError, public
+from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
 from ehss_rt.loop import COLUMNS, Loop, LoopStats, StopRequests
 from ehss_rt.reference import make_reference
@@ -26,6 +27,11 @@ log = get_logger("ehss_rt.run")
 
 # One per process: signals are process-wide.
 STOP = StopRequests()
+
+
+class DriverSetupError(RuntimeError):
+    """Building or opening a driver failed for a reason that is not its configuration (a
+    driver bug, a device that does not answer): exit code 9, the traceback in the log."""
 
 
 def install_stop_handlers() -> dict[int, Any]:
@@ -40,11 +46,15 @@ class RunResult:
     would_trip: list[dict[str, Any]]
     rt_status: dict[str, str]
     recording: str | None
-    cycles_expected: int
+    cycles_planned: int  # duration x rate
+    periods_elapsed: int  # cycles run + periods skipped, up to where the run ended
     rows_recorded: int
     header: dict[str, Any] = field(default_factory=dict)
     dry_run: bool = False
     stopped_by_operator: bool = False
+    valve_safe_confirmed: bool = True  # every safe() of the valve in the run was confirmed
+    valve_safe_reason: str | None = None  # why the first one was not
+    driver_errors: list[str] = field(default_factory=list)  # exceptions the guards caught
 
 
 def package_versions() -> dict[str, str]:
@@ -71,12 +81,41 @@ def default_recording_path(cfg: dict[str, Any]) -> Path:
 def make_drivers(cfg: dict[str, Any]) -> tuple[Any, Any]:
     """The sensor and the valve; the simulated plant is one object serving both roles."""
     s_name, v_name = cfg["sensor"]["driver"], cfg["valve"]["driver"]
-    sensor = drivers.load("sensor", s_name)(cfg["sensor"], cfg)
+    sensor = _driver_class("sensor", s_name)(cfg["sensor"], cfg)
     if s_name == "sim" and v_name == "sim":
         return sensor, sensor
     if v_name == "sim":
         raise ConfigError("valve.driver: 'sim' needs sensor.driver = 'sim' (one simulated plant)")
-    return sensor, drivers.load("valve", v_name)(cfg["valve"], cfg)
+    return sensor, _driver_class("valve", v_name)(cfg["valve"], cfg)
+
+
+def _driver_class(role: str, name: str) -> type[Driver]:
+    cls = drivers.load(role, name)
+    if not issubclass(cls, Driver):  # no exception guard: it could end a run in a traceback
+        raise TypeError(f"{role} driver {name!r}: {cls.__qualname__} does not derive from "
+                        "ehss_rt.drivers.base.Driver")
+    return cls
+
+
+def _setup_failed(what: str, exc: Exception) -> DriverSetupError:
+    """Log a driver's failure to build or open with its traceback; the error to raise."""
+    reason = f"{what}: {type(exc).__name__}: {exc}".splitlines()[0]
+    log.error("driver.setup_failed", reason=reason, exc_info=exc)
+    return DriverSetupError(reason)
+
+
+def _guarded_drivers(*objs: Any) -> list[Any]:
+    """Every distinct driver object behind the loop's two: fault wrappers' ``inner``, the
+    valve's ``transport``."""
+    seen: list[Any] = []
+    todo = list(objs)
+    while todo:
+        obj = todo.pop()
+        if obj is None or any(obj is s for s in seen):
+            continue
+        seen.append(obj)
+        todo += [vars(obj).get("inner"), vars(obj).get("transport")]
+    return seen
 
 
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
@@ -104,9 +143,16 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         if controller is None:
             controller = make_controller(controller_cfg, dt_s, cfg["safety"]["u_max_v"])
         reference = make_reference(cfg["reference"], cfg.get("_base_dir", ""))
-        sensor, valve = make_drivers(cfg)
-    except ValueError as exc:  # a value the schema admits but the part refuses
+    except ValueError as exc:  # a value the schema admits but the law or profile refuses
         raise ConfigError(str(exc).splitlines()[0]) from None
+    # Only a driver's validation (ConfigError) is the user's mistake; anything else is a bug
+    # or a device problem and must not look like one (docs/safety-contract.md, exit codes).
+    try:
+        sensor, valve = make_drivers(cfg)
+    except ConfigError:
+        raise
+    except Exception as exc:
+        raise _setup_failed("building the drivers", exc) from exc
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
     supervisor = Supervisor(cfg["safety"], dt_s, valve, hold_valve=dry_run)
@@ -145,10 +191,13 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             stack.enter_context(sensor)
             if valve is not sensor:
                 stack.enter_context(valve)
-        except ValueError as exc:  # a setting only the opened hardware can refuse
-            raise ConfigError(str(exc).splitlines()[0]) from None
-        # Whatever happens from here on, the valve ends safe (registered last: runs first).
-        stack.callback(valve.safe)
+        except ConfigError:  # a setting only the opened hardware can refuse
+            raise
+        except Exception as exc:
+            raise _setup_failed("opening the drivers", exc) from exc
+        # Whatever happens from here on, the valve ends safe (registered last: runs first);
+        # through the supervisor, so that a refusal is noted for the summary.
+        stack.callback(supervisor.make_valve_safe)
         if signal.getsignal(signal.SIGTERM) is not STOP:  # the CLI installs it at its start
             old_handlers = install_stop_handlers()
             stack.callback(lambda: [signal.signal(s, h) for s, h in old_handlers.items()])
@@ -174,13 +223,28 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             stats = loop.run()
         finally:
             try:
-                valve.safe()
+                supervisor.make_valve_safe()
             finally:  # nothing recorded is lost, whatever safe() did
                 rows = recorder.close()
     sup = supervisor
+    if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
+        sup.valve_unsafe_reason = getattr(valve, "safe_reason", None) or "close(): safe() " \
+            "not confirmed"  # the one close() made
+    driver_errors = []
+    for obj in _guarded_drivers(sensor, valve):
+        exc = getattr(obj, "last_exception", None)
+        if exc is not None:
+            reason = obj.last_exception_reason
+            driver_errors.append(reason)
+            log.error("driver.raised", driver=type(obj).__qualname__, reason=reason,
+                      exc_info=exc)
     if sup.trip is not None and not dry_run:
         log.warning("trip", kind=sup.trip.kind, detail=sup.trip.detail, cycle=sup.trip.cycle,
-                    t_s=sup.trip.t_s, **sup.trip.values)
+                    t_s=sup.trip.t_s, valve_safe_confirmed=sup.trip.valve_safe_confirmed,
+                    **sup.trip.values)
+    if sup.valve_unsafe_reason is not None:
+        log.warning("valve.not_confirmed_safe", reason=sup.valve_unsafe_reason,
+                    action="use the hardware e-stop")
     log.info("run.end", cycles=stats.cycles, skipped=stats.skipped, overruns=stats.overruns,
              rows_recorded=rows, wall_s=round(stats.wall_s, 3))
     return RunResult(
@@ -188,8 +252,11 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         would_trip=[dict(t.as_dict(), count=sup.would_trip_count[k])
                     for k, t in sup.would_trip.items()],
         rt_status=rt_status.as_dict(), recording=str(path) if path else None,
-        cycles_expected=loop.cycles_expected, rows_recorded=rows, header=header,
-        dry_run=dry_run, stopped_by_operator=STOP.count > stop_baseline)
+        cycles_planned=loop.n_cycles, periods_elapsed=loop.periods_elapsed,
+        rows_recorded=rows, header=header, dry_run=dry_run,
+        stopped_by_operator=STOP.count > stop_baseline,
+        valve_safe_confirmed=sup.valve_unsafe_reason is None,
+        valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors)
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
@@ -229,11 +296,15 @@ def summarise(result: RunResult, cfg: dict[str, Any], plot: str | None) -> dict[
         out.update(control_metrics(result.recording))
     out.update(timing_summary(stats))
     out.update({
-        "cycles": stats.cycles, "cycles_expected": result.cycles_expected,
+        "cycles": stats.cycles, "cycles_planned": result.cycles_planned,
+        "periods_elapsed": result.periods_elapsed,
         "skipped": stats.skipped, "overruns": stats.overruns,
         "trip": result.trip, "clock": cfg["loop"]["clock"], "wall_s": stats.wall_s,
-        "simulated_s": result.cycles_expected / cfg["loop"]["rate_hz"],
-        "realtime_factor": (result.cycles_expected / cfg["loop"]["rate_hz"]) / stats.wall_s
+        "valve_safe_confirmed": result.valve_safe_confirmed,
+        "valve_safe_reason": result.valve_safe_reason,
+        "driver_errors": result.driver_errors,
+        "simulated_s": result.periods_elapsed / cfg["loop"]["rate_hz"],
+        "realtime_factor": (result.periods_elapsed / cfg["loop"]["rate_hz"]) / stats.wall_s
         if stats.wall_s > 0 else None,
         "rows_recorded": result.rows_recorded, "recording": result.recording, "plot": plot,
         "rt_status": result.rt_status, "controller": cfg["controller"]["kind"],
@@ -258,7 +329,7 @@ def format_summary(summary: dict[str, Any]) -> str:
     rows = [
         ("controller", summary.get("controller")),
         ("clock", summary.get("clock")),
-        ("cycles run / expected", f"{summary['cycles']} / {summary['cycles_expected']}"),
+        ("cycles run / planned", f"{summary['cycles']} / {summary['cycles_planned']}"),
         ("skipped / overruns", f"{summary['skipped']} / {summary['overruns']}"),
         ("settled (2 % band)", summary.get("settled")),
         ("settling time [s]", summary.get("settling_time_s")),
@@ -275,6 +346,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         ("wall time [s]", summary.get("wall_s")),
         ("trip", summary["trip"]["kind"] + ": " + summary["trip"]["detail"]
          if summary.get("trip") else "none"),
+        ("valve safe", "confirmed" if summary.get("valve_safe_confirmed", True) else
+         f"NOT CONFIRMED ({summary.get('valve_safe_reason')}): use the hardware e-stop"),
         ("recording", summary.get("recording")),
         ("plot", summary.get("plot")),
     ]

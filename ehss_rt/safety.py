@@ -31,6 +31,9 @@ EXIT_SENSOR = 4  # the measurement failed: fault, stale, frozen
 EXIT_VALVE = 5  # the valve output failed
 EXIT_TIMING = 6  # the loop missed its deadlines
 EXIT_STOP = 7  # e-stop input
+# Not trips: they outrank the trip's own code (docs/safety-contract.md).
+EXIT_VALVE_NOT_SAFE = 8  # a safe() of the valve was not confirmed: use the hardware e-stop
+EXIT_DRIVER_ERROR = 9  # building or opening a driver failed, not because of its config
 
 TRIP_EXIT_CODES = {
     "position_limit": EXIT_LIMIT,
@@ -48,7 +51,8 @@ TRIP_EXIT_CODES = {
 class Trip:
     """Why, when and with which values the supervisor tripped."""
 
-    __slots__ = ("kind", "detail", "cycle", "t_s", "values")
+    __slots__ = ("kind", "detail", "cycle", "t_s", "values", "valve_safe_confirmed",
+                 "valve_safe_reason")
 
     def __init__(self, kind: str, detail: str, cycle: int, t_s: float,
                  values: dict[str, float]) -> None:
@@ -57,6 +61,9 @@ class Trip:
         self.cycle = cycle
         self.t_s = t_s
         self.values = values
+        # What the valve's safe() in the trip's cycle answered (None: not called, dry run).
+        self.valve_safe_confirmed: bool | None = None
+        self.valve_safe_reason: str | None = None
 
     @property
     def exit_code(self) -> int:
@@ -64,7 +71,9 @@ class Trip:
 
     def as_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "detail": self.detail, "cycle": self.cycle, "t_s": self.t_s,
-                "values": self.values, "exit_code": self.exit_code}
+                "values": self.values, "exit_code": self.exit_code,
+                "valve_safe_confirmed": self.valve_safe_confirmed,
+                "valve_safe_reason": self.valve_safe_reason}
 
     def __str__(self) -> str:
         return f"{self.kind}: {self.detail} (cycle {self.cycle}, t = {self.t_s:.3f} s)"
@@ -105,6 +114,8 @@ class Supervisor:
         self.enable_cycle = -1
         self.cycles_left = -1  # after a trip or a stop: cycles still to record
         self.stop_requested = False
+        # The first safe() of the valve that was not confirmed, and why (None: all were).
+        self.valve_unsafe_reason: str | None = None
 
     @property
     def live(self) -> bool:
@@ -162,6 +173,11 @@ class Supervisor:
                 self.enable_cycle = cycle
                 if not self.hold_valve:
                     self.valve.enable()
+                    # A refused or failed enable (the driver sent the valve safe): trip now,
+                    # do not wait for a write that a driver might not refuse.
+                    reason = getattr(self.valve, "fault", None)
+                    if reason is not None:
+                        self.valve_failed(cycle, t_s, reason)
             return 0.0
         # Over the time between the samples, not the nominal period: after a late cycle the
         # load has moved for longer, and that is not speed.
@@ -195,7 +211,7 @@ class Supervisor:
             self.state = DONE
             self.cycles_left = 0
             if not self.hold_valve:
-                self.valve.safe()
+                self.make_valve_safe()
             return 0.0
         return u
 
@@ -215,7 +231,7 @@ class Supervisor:
             self.state = DONE
             self.cycles_left = 0
             if not self.hold_valve:
-                self.valve.safe()
+                self.make_valve_safe()
             self.last_out = 0.0
 
     def valve_failed(self, cycle: int, t_s: float, reason: str | None) -> None:
@@ -251,9 +267,26 @@ class Supervisor:
         self.trip = self._make_trip(kind, detail, cycle, t_s, position, u_cmd)
         self.state = TRIPPED
         self.cycles_left = self.tail_cycles
-        self.valve.safe()
+        trip = self.trip
+        trip.valve_safe_confirmed = self.make_valve_safe()
+        if not trip.valve_safe_confirmed:
+            trip.valve_safe_reason = self._refusal_reason()
         self.last_out = 0.0
         return True
+
+    def make_valve_safe(self) -> bool:
+        """The valve's safe(), and whether it was confirmed; the first refusal is kept in
+        ``valve_unsafe_reason`` for the summary. The runner calls this too, at the end."""
+        if self.valve.safe() is not False:  # None: a driver whose safe() cannot fail
+            return True
+        if self.valve_unsafe_reason is None:
+            self.valve_unsafe_reason = self._refusal_reason()
+        return False
+
+    def _refusal_reason(self) -> str:
+        valve = self.valve
+        return (getattr(valve, "safe_reason", None) or getattr(valve, "fault", None)
+                or "safe() not confirmed")
 
     def _make_trip(self, kind: str, detail: str, cycle: int, t_s: float, position: float,
                    u_cmd: float) -> Trip:

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehss_rt.faults import KINDS, parse_faults, run_case
+from ehss_rt.faults import EXPECTED_EXIT, KINDS, parse_faults, run_case
 from ehss_rt.recorder import read_recording
 from ehss_rt.safety import DONE, TRIPPED
 
@@ -25,7 +25,13 @@ def test_every_fault_on_the_simulated_plant_is_caught_and_the_valve_goes_safe(
     assert "error" not in row, row
     assert row["trip"] in row["expected_trip"].split("|"), row
     assert row["valve_safe_within_one_cycle"], row
-    assert row["valve_volts_after_trip"] == 0.0, row
+    if kind in EXPECTED_EXIT:  # the valve cannot be centred: the run must say so
+        assert row["valve_safe_reported"] and row["exit_code"] == EXPECTED_EXIT[kind], row
+        assert row["valve_safe_confirmed"] is False, row
+        assert row["valve_volts_after_trip"] != 0.0, row  # NaN: still enabled, as refused
+    else:
+        assert row["valve_volts_after_trip"] == 0.0, row
+        assert row["valve_safe_confirmed"] is True, row
     assert row["recording_intact"], row
     assert row["pass"], row
 

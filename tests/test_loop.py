@@ -128,8 +128,8 @@ def test_real_clock_accounts_for_every_cycle(tmp_path: Path):
                              "loop.overrun_max_total=1000000"])
     result = run(cfg, record_path=path)
     stats = result.stats
-    assert stats.cycles + stats.skipped == result.cycles_expected
-    assert result.cycles_expected >= 2000  # the last cycle may have skipped past the end
+    assert stats.cycles + stats.skipped == result.periods_elapsed == result.cycles_planned
+    assert result.cycles_planned == 2000  # 2 s at 1 kHz; no trip: every period accounted
     assert result.rows_recorded == stats.cycles
     header, data = read_recording(path)
     t = data[:, header["columns"].index("t_s")]
@@ -276,4 +276,4 @@ def test_a_late_wake_up_skips_and_stays_on_the_grid(tmp_path: Path):
     assert np.allclose(cols["t_s"], cols["cycle"] / 1000.0)
     after = cols["cycle"] > 200
     assert cols["cycle"][after][0] >= 203
-    assert result.stats.cycles + result.stats.skipped == result.cycles_expected == 500
+    assert result.stats.cycles + result.stats.skipped == result.periods_elapsed == 500

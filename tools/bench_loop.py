@@ -32,7 +32,7 @@ def virtual_speed(repeats: int, tmp: Path) -> dict[str, Any]:
     for i in range(repeats):
         cfg = load_config(None, ["loop.clock=virtual"])
         result = run(cfg, record_path=tmp / f"v{i}.ehrec")
-        factors.append((result.cycles_expected / cfg["loop"]["rate_hz"]) / result.stats.wall_s)
+        factors.append((result.periods_elapsed / cfg["loop"]["rate_hz"]) / result.stats.wall_s)
     return {"scenario_s": 30.0, "sim_s_per_wall_s_median": statistics.median(factors),
             "runs": factors}
 

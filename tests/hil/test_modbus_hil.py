@@ -60,7 +60,7 @@ def test_closed_loop_settles_like_the_bench(mode: str, cli: Cli, tmp_path: Path)
     summary = _summary(proc)
     assert summary["trip"] is None, summary["trip"]
     assert proc.returncode == 0, proc.stderr
-    assert summary["cycles"] > 0.9 * summary["cycles_expected"]
+    assert summary["cycles"] > 0.9 * summary["cycles_planned"]
     final = abs(summary["final_error_m"])
     assert final <= 2.0 * reference, (final, reference)
     # the step was followed: the load moved most of the way towards the 0.1 m step
