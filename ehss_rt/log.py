@@ -44,7 +44,9 @@ def configure(level: str | None = None) -> None:
         ],
         wrapper_class=structlog.make_filtering_bound_logger(
             getattr(logging, name, logging.WARNING)),
-        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
+        # sys.stderr looked up at each event, not once: a redirected stderr (a test's
+        # capture, a daemon's log file) gets the events logged after the redirection.
+        logger_factory=lambda *args: structlog.PrintLogger(sys.stderr),
         cache_logger_on_first_use=False,  # so that configure() applies to existing loggers
     )
     _configured = True

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from ehss_rt.drivers.base import PositionSample
+from ehss_rt.drivers.sim import SimPlant
 
 from ehss_rt.config import load_config
 from ehss_rt.loop import COLUMNS
@@ -277,3 +279,160 @@ def test_a_late_wake_up_skips_and_stays_on_the_grid(tmp_path: Path):
     after = cols["cycle"] > 200
     assert cols["cycle"][after][0] >= 203
     assert result.stats.cycles + result.stats.skipped == result.periods_elapsed == 500
+
+
+# -- a driver with a bug: the loop trips on it, never a traceback exit 1 ---------------------
+
+class BrokenPlant(SimPlant):
+    """The simulated plant with a bug (as a short Modbus reply indexed with [0] was): the
+    chosen method raises IndexError from ``AT_S`` of plant time on."""
+
+    METHOD = "read"
+    AT_S = 1.0
+    made: list[BrokenPlant] = []
+
+    def __init__(self, options: dict, cfg: dict) -> None:
+        super().__init__(options, cfg)
+        self.safe_calls = 0
+        BrokenPlant.made.append(self)
+
+    def _bug(self, method: str) -> None:
+        if self.METHOD == method and self.sim.t_s >= self.AT_S:
+            [][0]  # noqa: B018 - the bug
+
+    def read(self) -> PositionSample:
+        sample = super().read()
+        self._bug("read")
+        return sample
+
+    def write(self, volts: float) -> bool:
+        self._bug("write")
+        return super().write(volts)
+
+    def enable(self) -> None:
+        self._bug("enable")
+        super().enable()
+
+    def safe(self) -> bool:
+        self.safe_calls += 1
+        return super().safe()
+
+
+@pytest.fixture
+def broken_plant(monkeypatch):  # type: ignore[no-untyped-def]
+    """``ehss-rt run`` builds BrokenPlant wherever the config names the "sim" driver."""
+    from ehss_rt import drivers
+
+    real = drivers.load
+    monkeypatch.setattr(drivers, "load",
+                        lambda role, name: BrokenPlant if name == "sim" else real(role, name))
+    BrokenPlant.made = []
+
+    def configure(method: str, at_s: float) -> None:
+        monkeypatch.setattr(BrokenPlant, "METHOD", method)
+        monkeypatch.setattr(BrokenPlant, "AT_S", at_s)
+
+    return configure
+
+
+@pytest.mark.parametrize(("method", "at_s", "kind", "code"), [
+    ("read", 1.0, "sensor_fault", 4),
+    ("write", 1.0, "valve_fault", 5),
+    ("enable", 0.0, "valve_fault", 5),  # the enable itself: the valve never goes live
+])
+def test_a_driver_that_raises_trips_with_its_roles_code_through_ehss_rt_run(
+        broken_plant, capfd, tmp_path: Path, method: str, at_s: float, kind: str, code: int):
+    from ehss_rt import cli
+
+    broken_plant(method, at_s)
+    rec = tmp_path / "r.ehrec"
+    rc = cli.main(["run", "--clock", "virtual", "--duration", "3", "--json", "--no-plot",
+                   "--record", str(rec)])
+    out, err = capfd.readouterr()
+    assert rc == code, err[-3000:]
+    summary = json.loads(out)
+    trip = summary["trip"]
+    assert trip["kind"] == kind and trip["exit_code"] == code
+    assert trip["detail"].startswith("IndexError: list index out of range (in BrokenPlant.")
+    assert trip["valve_safe_confirmed"] is True and summary["valve_safe_confirmed"] is True
+    assert any("IndexError" in e for e in summary["driver_errors"])
+    # The traceback is in the log, not on the way out of the process.
+    assert "event='driver.raised'" in err and "Traceback (most recent call last)" in err
+    (plant,) = BrokenPlant.made
+    assert plant.safe_calls >= 1 and not plant.sim.enabled and plant.sim.command_v == 0.0
+    header, data = read_recording(rec)
+    cols = {n: data[:, i] for i, n in enumerate(header["columns"])}
+    assert summary["rows_recorded"] == summary["cycles"] == len(data)  # nothing lost
+    tripped = cols["cycle"] >= trip["cycle"]
+    assert np.all(cols["state"][tripped] == TRIPPED)
+    assert np.all(cols["u_applied_v"][cols["cycle"] > trip["cycle"]] == 0.0)
+    if method == "enable":
+        assert np.all(cols["u_applied_v"] == 0.0)
+    else:
+        assert trip["t_s"] == pytest.approx(at_s, abs=0.0015)  # caught in its cycle
+
+
+# -- names that say what they are -----------------------------------------------------------
+
+class _SlowRecorder:
+    """A recorder whose appender takes ``slow_us`` at cycle ``at``: the time shows up where
+    the loop says it does."""
+
+    def __init__(self, at: int, slow_us: float) -> None:
+        self.rows: list[tuple] = []
+        self.at, self.slow_us = at, slow_us
+
+    def appender(self):  # type: ignore[no-untyped-def]
+        def record(*row: float) -> None:
+            self.rows.append(row)
+            if row[1] == self.at:
+                end = time.perf_counter() + self.slow_us * 1e-6
+                while time.perf_counter() < end:
+                    pass
+        return record
+
+
+def test_tet_is_wake_to_write_plus_the_previous_cycles_record_time():
+    from ehss_rt import rt
+    from ehss_rt.control import make_controller
+    from ehss_rt.loop import Loop
+    from ehss_rt.reference import make_reference
+    from ehss_rt.safety import Supervisor
+
+    cfg = _cfg("controller.do.b0=0.0078")
+    plant = SimPlant(cfg["sensor"], cfg)
+    recorder = _SlowRecorder(at=100, slow_us=3000.0)
+    loop = Loop(clock=rt.VirtualClock(), sensor=plant, valve=plant,
+                controller=make_controller(cfg["controller"], 1e-3, 10.0),
+                reference=make_reference(cfg["reference"], ""),
+                supervisor=Supervisor(cfg["safety"], 1e-3, plant), recorder=recorder,
+                rate_hz=1000.0, duration_s=0.3, relative_reference=True,
+                overrun_startup_cycles=0, overrun_max_consecutive=1 << 30,
+                overrun_max_total=1 << 30)
+    with plant:
+        loop.run()
+    data = np.array(recorder.rows)
+    col = {n: data[:, i] for i, n in enumerate(COLUMNS)}
+    phases = col["read_us"] + col["control_us"] + col["safety_us"] + col["write_us"]
+    # tet_us = this cycle's wake-to-write (the sum of its phases) + the record_us column,
+    # which is the previous cycle's record time.
+    assert np.allclose(col["tet_us"], phases + col["record_us"], rtol=1e-9, atol=1e-3)
+    assert col["record_us"][0] == 0.0
+    assert col["record_us"][101] >= 3000.0 and col["tet_us"][101] >= 3000.0
+    assert col["tet_us"][100] < 3000.0  # a row cannot hold its own record time
+    assert loop.periods_elapsed == loop.n_cycles == 300
+
+
+def test_a_tripped_run_reports_cycles_run_against_cycles_planned(tmp_path: Path):
+    from ehss_rt.runner import format_summary, summarise
+
+    cfg = _cfg("loop.duration_s=30", "safety.position_max_m=0.08", "safety.tail_s=0.1",
+               "record.enabled=false")
+    result = run(cfg)
+    assert result.trip is not None
+    summary = summarise(result, cfg, None)
+    assert summary["cycles_planned"] == 30000
+    assert summary["cycles"] == summary["periods_elapsed"] < 30000  # virtual: none skipped
+    assert summary["simulated_s"] == pytest.approx(summary["cycles"] / 1000.0)
+    line = next(li for li in format_summary(summary).splitlines() if "cycles run" in li)
+    assert line.split()[-3:] == [str(summary["cycles"]), "/", "30000"], line
