@@ -4,6 +4,7 @@ on what the server received, the way the valve would have seen it."""
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ from ehss_rt.drivers.atos_dhzo import (
 )
 from ehss_rt.drivers.modbus_io import ModbusAnalogOutput
 from modbus_plant import PlantServer
+from refusing_modbus import RefusingCoupler
 
 from ehss_rt import drivers
 from ehss_rt.config import ConfigError, load_config
@@ -235,3 +237,102 @@ def test_module_watchdog_centres_when_the_pc_goes_quiet(tmp_path: Path) -> None:
             assert round(rows[-2][1], 2) == 3.0 and rows[-2][2]  # the last command ...
             assert rows[-1][1] == 0.0 and rows[-1][2] is False  # ... then the module's own
             assert valve.fault is None  # the driver itself saw nothing wrong
+
+
+# -- safe() reports, and a transport that raises: against an independent raw-socket coupler ----
+
+# The HIL TCP map: the position is int16 0..27648 for 0..0.3 m, so 0.05 m is code 4608.
+REST_CODE = round(0.05 / 0.3 * 27648)
+
+
+def _coupler_cfg(coupler: RefusingCoupler, *sets: str) -> dict[str, Any]:
+    cfg = load_config(PlantServer("tcp", Path(".")).config, ["hil.server=''", *sets])
+    cfg["sensor"]["endpoint"] = coupler.endpoint
+    cfg["valve"]["modbus"]["endpoint"] = coupler.endpoint
+    return cfg
+
+
+def test_a_module_that_refuses_the_centring_and_the_disable_is_reported_not_safe() -> None:
+    with RefusingCoupler(REST_CODE, refuse_after_s=0.3) as coupler:
+        valve = _valve(_coupler_cfg(coupler))
+        with valve:
+            valve.enable()
+            assert valve.write(2.0)
+            assert valve.safe() is True and valve.safe_confirmed  # the module still answers
+            valve.enable()
+            assert valve.write(2.0)
+            time.sleep(0.4)
+            assert valve.write(2.0) is False
+            assert valve.safe() is False
+            assert valve.safe_confirmed is False
+            reason = valve.safe_reason or ""
+            assert "centre write refused" in reason and "disable refused" in reason, reason
+            assert "modbus exception 4" in reason, reason
+            assert valve.fault is not None and "safe() not confirmed" in valve.fault
+        assert valve.safe() is False  # closed: the last attempt's answer stands
+    # On the wire: after the refusals began, nothing was taken (the module kept 2 V, enabled).
+    taken = [w for w in coupler.writes if w[4]]
+    assert taken[-1][1:4] in ((6, 0, round(2.0 / 10.0 * 32767)), (5, 0, 0xFF00))
+    assert any(not ok for *_, ok in coupler.writes)
+
+
+def test_a_refusal_after_a_confirmed_safe_does_not_unconfirm_it() -> None:
+    # Centred and disabled, confirmed; then the link fails: nothing live was sent since, so
+    # the valve is still as confirmed (a trip's safe() followed by the end-of-run one).
+    with RefusingCoupler(REST_CODE, refuse_after_s=0.3) as coupler:
+        valve = _valve(_coupler_cfg(coupler))
+        with valve:
+            valve.enable()
+            assert valve.write(1.0) and valve.safe() is True
+            time.sleep(0.4)
+            assert valve.write(1.0) is False  # refused, but it would only have sent centre
+            assert valve.safe() is True
+            valve.enable()  # the latched fault refuses it: nothing is asked of the module
+            assert not valve.enabled and valve.safe() is True
+
+
+def test_an_empty_reply_to_the_fault_input_read_is_a_valve_fault_not_an_exception() -> None:
+    # The issue's case: a well-formed reply with no data to the valve's fault-input read.
+    # Whatever the transport makes of it, nothing leaves write() and the valve ends safe.
+    with RefusingCoupler(REST_CODE) as coupler:
+        valve = _valve(_coupler_cfg(coupler, "valve.fault_every=1"))
+        valve.open()
+        valve.enable()
+        assert valve.enabled and valve.write(1.0)
+        coupler.empty_bit_replies = True
+        assert valve.write(1.0) is False  # its fault-input read met the empty reply
+        assert valve.fault is not None and not valve.enabled, valve.fault
+        valve.close()
+    last = {}
+    for _, fc, address, value, taken in coupler.writes:
+        if taken:
+            last[(fc, address)] = value
+    assert last[(6, 0)] == 0 and last[(5, 0)] == 0  # centre, then enable off, on the wire
+
+
+def test_a_run_whose_valve_refuses_safe_exits_8_and_says_so_everywhere(capfd,
+                                                                       tmp_path: Path) -> None:
+    from ehss_rt import cli
+    from ehss_rt.recorder import read_recording
+
+    with RefusingCoupler(REST_CODE, refuse_after_s=1.0) as coupler:
+        rec = tmp_path / "r.ehrec"
+        rc = cli.main(["run", str(PlantServer("tcp", Path(".")).config), "--json",
+                       "--no-plot", "--duration", "3", "--record", str(rec),
+                       "--set", "hil.server=''", "--set", f"sensor.endpoint={coupler.endpoint!r}",
+                       "--set", f"valve.modbus.endpoint={coupler.endpoint!r}",
+                       "--set", "loop.overrun_max_consecutive=1000000",
+                       "--set", "loop.overrun_max_total=1000000", "--set", "loop.priority=0"])
+    out, err = capfd.readouterr()
+    assert rc == 8, err[-3000:]
+    summary = json.loads(out)
+    trip = summary["trip"]
+    assert trip["kind"] in ("sensor_fault", "valve_fault") and trip["exit_code"] in (4, 5)
+    assert trip["valve_safe_confirmed"] is False and "refused" in trip["valve_safe_reason"]
+    assert summary["valve_safe_confirmed"] is False
+    assert "modbus exception 4" in summary["valve_safe_reason"]
+    assert "event='valve.not_confirmed_safe'" in err  # the structured log's warning
+    assert "NOT confirmed safe" in err and "hardware e-stop" in err  # the operator's line
+    header, data = read_recording(rec)
+    assert summary["rows_recorded"] == summary["cycles"] == len(data)  # nothing lost
+    assert coupler.refused > 0
