@@ -6,8 +6,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import scipy.io
 
+from ehss_rt.config import ConfigError
 from ehss_rt.recorder import read_recording
 
 
@@ -54,6 +56,11 @@ def test_a_trip_exits_with_its_own_code(cli):
                "--set", "safety.position_max_m=0.08")
     assert proc.returncode == 3
     assert "position_limit" in proc.stdout
+    # cycles run against the 5 000 planned, not against the counter reached
+    line = next(li for li in proc.stdout.splitlines() if "cycles run / planned" in li)
+    run_cycles = int(line.split()[-3])
+    assert line.split()[-1] == "5000" and 0 < run_cycles < 5000, line
+    assert "valve safe" in proc.stdout and "confirmed" in proc.stdout
 
 
 def test_dry_run_lists_what_would_trip_and_applies_nothing(cli, tmp_path: Path):
@@ -108,3 +115,52 @@ def test_identify_stops_at_the_limits(cli):
     out = json.loads(proc.stdout)
     assert out["trip"] is not None and out["b0_mps_per_v"] is None
     assert proc.returncode == out["trip"]["exit_code"] != 0
+
+
+# -- errors that are not config errors (exit 9, traceback logged) and those that are (2) -------
+
+def _driver_that(fails_in: str, exc: Exception) -> type:
+    from ehss_rt.drivers.sim import SimPlant
+
+    class Failing(SimPlant):
+        def __init__(self, options: dict, cfg: dict) -> None:
+            if fails_in == "init":
+                raise exc
+            super().__init__(options, cfg)
+
+        def open(self) -> None:
+            if fails_in == "open":
+                raise exc
+            super().open()
+
+    return Failing
+
+
+@pytest.mark.parametrize(("fails_in", "exc", "code"), [
+    ("init", TypeError("unsupported operand type(s) for +: 'int' and 'str'"), 9),
+    ("init", ValueError("a bug that happens to be a ValueError"), 9),
+    ("open", RuntimeError("the module answered nonsense"), 9),
+    ("init", ConfigError("sensor.port: no serial port configured"), 2),
+    ("open", ConfigError("sensor.port: /dev/ttyX does not exist"), 2),
+])
+def test_only_config_errors_from_the_drivers_are_exit_2(monkeypatch, capfd, tmp_path: Path,
+                                                       fails_in: str, exc: Exception,
+                                                       code: int):
+    from ehss_rt import cli, drivers
+
+    failing = _driver_that(fails_in, exc)
+    monkeypatch.setattr(drivers, "load", lambda role, name: failing)
+    monkeypatch.chdir(tmp_path)
+    rc = cli.main(["run", "--clock", "virtual", "--duration", "1", "--json", "--no-plot"])
+    out, err = capfd.readouterr()
+    assert rc == code, err
+    assert out == ""  # nothing ran, nothing to summarise
+    lines = err.strip().splitlines()
+    if code == 2:  # the user's mistake: one line, no traceback
+        assert lines == [f"ehss-rt: error: {exc}"]
+    else:  # a bug or a device problem: named as such, with its traceback in the log
+        assert lines[-1].startswith("ehss-rt: error: ") and type(exc).__name__ in lines[-1]
+        assert "not a config error" in lines[-1]
+        assert "event='driver.setup_failed'" in err
+        assert "Traceback (most recent call last)" in err and str(exc) in err
+    assert not list(tmp_path.glob("runs/*")) # the recording opens after the drivers do
