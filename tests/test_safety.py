@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 
-from ehss_rt.drivers.base import FAULT, OK, STALE, PositionSample
+import pytest
+from ehss_rt.drivers.base import ESTOP_REASON, FAULT, OK, STALE, PositionSample
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -222,3 +223,71 @@ def test_an_estop_reported_by_the_valve_is_an_estop_trip():
     k = running(sup, sample)
     sup.valve_failed(k, 0.0, ESTOP_REASON)
     assert sup.trip.kind == "estop" and sup.trip.exit_code == 7
+
+
+class RefusingValve(Valve):
+    """A valve whose module refuses: enable() may be refused (fault), safe() not confirmed."""
+
+    def __init__(self, refuse_enable: str | None = None) -> None:
+        super().__init__()
+        self.fault: str | None = None
+        self.refuse_enable = refuse_enable
+        self.refuse_safe = False
+        self.safe_reason: str | None = None
+
+    def enable(self) -> None:
+        if self.refuse_enable:
+            self.fault = self.refuse_enable
+            return
+        super().enable()
+
+    def safe(self) -> bool:  # type: ignore[override]
+        super().safe()
+        if self.refuse_safe:
+            self.safe_reason = "centre write refused: modbus exception 4"
+            return False
+        return True
+
+
+def test_a_trip_records_whether_the_valves_safe_was_confirmed():
+    valve = RefusingValve()
+    sup = Supervisor(safety(), DT, valve)
+    sample = PositionSample()
+    k = running(sup, sample)
+    valve.refuse_safe = True
+    sample.fault("timeout")
+    sup.check(k, 0.0, sample, 0.0)
+    trip = sup.trip.as_dict()
+    assert trip["kind"] == "sensor_fault" and trip["exit_code"] == 4  # the trip keeps its code
+    assert trip["valve_safe_confirmed"] is False
+    assert trip["valve_safe_reason"] == "centre write refused: modbus exception 4"
+    assert sup.valve_unsafe_reason == trip["valve_safe_reason"]
+    valve.refuse_safe = False
+    assert sup.make_valve_safe() is True
+    assert sup.valve_unsafe_reason is not None  # the first refusal is what the run reports
+
+
+def test_a_confirmed_trip_says_so_and_a_dry_run_trip_calls_no_safe():
+    sup = Supervisor(safety(), DT, RefusingValve())
+    sample = PositionSample()
+    k = running(sup, sample)
+    sample.fault("timeout")
+    sup.check(k, 0.0, sample, 0.0)
+    assert sup.trip.valve_safe_confirmed is True and sup.trip.valve_safe_reason is None
+    dry = Supervisor(safety(position_max_m=0.05), DT, RefusingValve(), hold_valve=True)
+    sample.set(0.1, 0, OK, "")
+    dry.check(0, 0.0, sample, 0.0)
+    assert dry.trip.valve_safe_confirmed is None  # not asked: the valve was never enabled
+
+
+@pytest.mark.parametrize(("reason", "kind"), [("enable failed: modbus exception 4", "valve_fault"),
+                                              (ESTOP_REASON, "estop")])
+def test_an_enable_the_valve_refuses_trips_in_the_same_cycle(reason: str, kind: str):
+    valve = RefusingValve(refuse_enable=reason)
+    sup = Supervisor(safety(startup_healthy_cycles=3), DT, valve)
+    sample = PositionSample()
+    for k in range(3):
+        sample.set(0.1, k * 1_000_000, OK, "")
+        sup.check(k, k * DT, sample, 0.0)
+    assert sup.state == TRIPPED and sup.trip.kind == kind and sup.trip.cycle == 2
+    assert valve.safe_calls == 1 and not valve.enabled
