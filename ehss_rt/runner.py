@@ -114,7 +114,8 @@ def _guarded_drivers(*objs: Any) -> list[Any]:
         if obj is None or any(obj is s for s in seen):
             continue
         seen.append(obj)
-        todo += [vars(obj).get("inner"), vars(obj).get("transport")]
+        attrs = getattr(obj, "__dict__", {})  # not getattr: a wrapper forwards what it lacks
+        todo += [attrs.get("inner"), attrs.get("transport")]
     return seen
 
 
@@ -228,8 +229,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                 rows = recorder.close()
     sup = supervisor
     if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
-        sup.valve_unsafe_reason = getattr(valve, "safe_reason", None) or "close(): safe() " \
-            "not confirmed"  # the one close() made
+        # The safe() that close() made, after the supervisor's last one.
+        sup.valve_unsafe_reason = getattr(valve, "safe_reason", None) or "safe() in close()"
     driver_errors = []
     for obj in _guarded_drivers(sensor, valve):
         exc = getattr(obj, "last_exception", None)
