@@ -138,17 +138,18 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         title = "dry run (valve held safe)" if dry_run else "run"
         print(f"ehss-rt {title}: {cfg['_source']}")
         print(format_summary(summary))
-    return _exit_code(result)
+    return _exit_code(result.valve_safe_confirmed, result.valve_safe_reason, result.trip)
 
 
-def _exit_code(result: Any) -> int:
+def _exit_code(valve_safe_confirmed: bool, valve_safe_reason: str | None,
+               trip: dict[str, Any] | None) -> int:
     """A valve not confirmed safe outranks everything: the operator must act on it."""
-    if not result.valve_safe_confirmed:
-        print(f"ehss-rt: WARNING: the valve was NOT confirmed safe ({result.valve_safe_reason})"
-              ": it may still be live. Use the hardware e-stop.", file=sys.stderr)
+    if not valve_safe_confirmed:
+        print(f"ehss-rt: WARNING: the valve was NOT confirmed safe ({valve_safe_reason}): it "
+              "may still be live. Use the hardware e-stop.", file=sys.stderr)
         return EXIT_VALVE_NOT_SAFE
-    if result.trip:
-        return int(result.trip["exit_code"])
+    if trip:
+        return int(trip["exit_code"])
     return 0
 
 
@@ -260,7 +261,7 @@ def cmd_identify(args: argparse.Namespace) -> int:
               f"-{args.volts} V -> {out.get('velocity_minus_mps', 0):.5f} m/s\n"
               f"  b0 = {out['b0_mps_per_v']:.5f} m/s/V: set controller.do.b0 = "
               f"{out['b0_mps_per_v']:.5f} in the rig config")
-    return int(out["trip"]["exit_code"]) if out["trip"] else 0
+    return _exit_code(out["valve_safe_confirmed"], out["valve_safe_reason"], out["trip"])
 
 
 def cmd_faults(args: argparse.Namespace) -> int:

@@ -25,7 +25,9 @@ def identify(cfg: dict[str, Any], u_v: float, hold_s: float, record_path: Path) 
            "reference": {**cfg["reference"], "kind": "step", "amplitude_m": 0.0}}
     result = run(cfg, record_path=record_path, controller=law)
     out: dict[str, Any] = {"u_v": u_v, "hold_s": hold_s, "recording": str(record_path),
-                           "trip": result.trip}
+                           "trip": result.trip,
+                           "valve_safe_confirmed": result.valve_safe_confirmed,
+                           "valve_safe_reason": result.valve_safe_reason}
     if result.trip is not None:
         out["b0_mps_per_v"] = None
         return out
