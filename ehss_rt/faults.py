@@ -463,18 +463,19 @@ def run_matrix(paths: list[str]) -> list[dict[str, Any]]:
     return rows
 def format_matrix(rows: list[dict[str, Any]]) -> str:
     head = ("path", "fault", "by", "trip", "after [cycles]", "safe in 1 cycle", "valve [V]",
-            "recording", "exit", "pass")
+            "confirmed", "recording", "exit", "pass")
     table = [head]
     for r in rows:
         if "error" in r:
             table.append((r["path"], r["fault"], r["injected_by"], "ERROR", r["error"][:40],
-                          "-", "-", "-", "-", "FAIL"))
+                          "-", "-", "-", "-", "-", "FAIL"))
             continue
         volts = r["valve_volts_after_trip"]
         table.append((r["path"], r["fault"], r["injected_by"], str(r["trip"]),
                       str(r["detected_after_cycles"]),
                       "yes" if r["valve_safe_within_one_cycle"] else "no",
                       "-" if volts is None else f"{volts:.3f}",
+                      "yes" if r["valve_safe_confirmed"] else "NO",
                       "intact" if r["recording_intact"] else "LOST ROWS", str(r["exit_code"]),
                       "pass" if r["pass"] else "FAIL"))
     widths = [max(len(row[i]) for row in table) for i in range(len(head))]
