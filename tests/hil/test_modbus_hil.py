@@ -92,7 +92,12 @@ def test_line_cut_trips_and_the_module_centres_the_valve(cli: Cli, tmp_path: Pat
     assert summary["trip"] is not None
     assert summary["trip"]["kind"] in ("sensor_fault", "valve_fault"), summary["trip"]
     assert "timeout" in summary["trip"]["detail"]
-    assert proc.returncode == {"sensor_fault": 4, "valve_fault": 5}[summary["trip"]["kind"]]
+    assert summary["trip"]["exit_code"] == {"sensor_fault": 4,
+                                            "valve_fault": 5}[summary["trip"]["kind"]]
+    # ... and the software's safe() was not confirmed: the run says so, exit 8
+    # (docs/safety-contract.md), even though the watchdog did centre the valve.
+    assert summary["valve_safe_confirmed"] is False and "timeout" in summary["valve_safe_reason"]
+    assert proc.returncode == 8 and "hardware e-stop" in proc.stderr
     rows = _received(rx)
     assert any(abs(v) > 0.1 for _, v, en in rows if en)
     assert rows[-1][1] == 0.0 and rows[-1][2] is False  # the watchdog's safe state
