@@ -227,8 +227,11 @@ class FaultyValve(Driver):
 
     def safe(self) -> bool:
         if self._refusing():  # the module takes nothing: the valve stays as it was
-            confirmed = False
-            self.safe_reason = REFUSED_SAFE_REASON
+            # ... which is safe if it was never enabled (a dry run), as the DHZO driver
+            # answers for a valve it confirmed centred and has not enabled since.
+            confirmed = valve_state(self.inner) == (0.0, False)
+            if not confirmed:
+                self.safe_reason = REFUSED_SAFE_REASON
         else:
             confirmed = self.inner.safe() is not False
             if not confirmed:

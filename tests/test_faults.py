@@ -103,3 +103,22 @@ def test_the_matrix_fails_a_row_whose_trip_does_not_make_the_valve_safe(tmp_path
     row = run_case("sim", "nan", tmp_path)
     assert row["trip"] == "not_finite"
     assert not row["valve_safe_within_one_cycle"] and not row["pass"]
+
+
+def test_a_module_that_refuses_only_matters_once_the_valve_was_live(cli, tmp_path: Path):
+    # A dry run never enables the valve: a module refusing its centring leaves it as safe as
+    # it was. A live run tripping on the refusal is not confirmed safe: exit 8.
+    args = ("--clock", "virtual", "--duration", "2", "--json", "--no-plot", "--record", "r.ehrec")
+    dry = cli("dry-run", *args, "--fault", "safe_refused@1")
+    assert dry.returncode == 0, dry.stderr
+    assert json.loads(dry.stdout)["valve_safe_confirmed"] is True
+    from ehss_rt.config import load_config
+    from ehss_rt.faults import FaultSpec, wrapper_for
+    from ehss_rt.runner import run
+
+    cfg = load_config(None, ["loop.clock=virtual", "loop.duration_s=2"])
+    result = run(cfg, record_path=tmp_path / "live.ehrec",
+                 wrap_drivers=wrapper_for([FaultSpec("safe_refused", 1.0)], cfg))
+    assert result.trip is not None and result.trip["kind"] == "valve_fault"
+    assert result.trip["valve_safe_confirmed"] is False and not result.valve_safe_confirmed
+    assert result.valve_safe_reason is not None and "refuses" in result.valve_safe_reason
