@@ -58,7 +58,10 @@ class PositionSample:
 def raised_reason(exc: BaseException, where: str) -> str:
     """The one-line reason for an exception caught by the guard: "TypeName: message (in
     where)"."""
-    text = str(exc).splitlines()[0] if str(exc) else ""
+    try:
+        text = str(exc).splitlines()[0] if str(exc) else ""
+    except Exception:  # noqa: BLE001 - an exception whose __str__ fails must not escape
+        text = "<unprintable>"
     return f"{type(exc).__name__}: {text} (in {where})" if text else (
         f"{type(exc).__name__} (in {where})")
 

@@ -163,3 +163,16 @@ def test_keyboard_interrupt_is_not_swallowed():
 
     with pytest.raises(KeyboardInterrupt):
         Interrupted().read()
+
+
+def test_an_exception_that_cannot_even_be_printed_is_still_a_fault():
+    class Unprintable(Exception):
+        def __str__(self) -> str:
+            raise RuntimeError("no")
+
+    class Bad(Driver):
+        def read(self) -> PositionSample:
+            raise Unprintable
+
+    assert Bad().read().reason == "Unprintable: <unprintable> (in test_an_exception_that_" \
+        "cannot_even_be_printed_is_still_a_fault.<locals>.Bad.read)"
