@@ -214,7 +214,11 @@ def _validate(schema: Schema, given: Mapping[str, Any], where: str) -> dict[str,
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """``section.key=value`` -> (["section", "key"], value); the value is read as TOML."""
+    """``section.key=value`` -> (["section", "key"], value); the value is read as TOML.
+
+    A word TOML does not read is the string itself (``controller.kind=sta``); one it reads as
+    another type (``true``, ``1``) is turned back into its text for a string-typed key by
+    :func:`load_config`, which knows the schema."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     dotted, raw = text.split("=", 1)
@@ -264,13 +268,32 @@ def load_config(name: str | Path | None = None, overrides: Iterable[str] = ()) -
     """
     path = resolve_path(name)
     raw = read_toml(path)
+    texts: list[tuple[list[str], str]] = []
     for text in overrides:
         parts, value = parse_override(text)
         _apply(raw, parts, value)
+        if not isinstance(value, str):
+            texts.append((parts, text.split("=", 1)[1].strip()))
+    if texts:  # a bare word for a string-typed key is that word: ntsm.velocity=true
+        schema = _schema_for(raw)
+        for parts, word in texts:
+            key = _key_at(schema, parts)
+            if key is not None and key.type is str:
+                _apply(raw, parts, word)
     return validate(raw, source=path)
 
 
-def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, Any]:
+def _key_at(schema: Schema, parts: list[str]) -> Key | None:
+    node: Any = schema
+    for part in parts:
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node if isinstance(node, Key) else None
+
+
+def _schema_for(raw: Mapping[str, Any]) -> Schema:
+    """The schema of a run: the base sections plus the named drivers' own options."""
     schema = base_schema()
     for role in ("sensor", "valve"):
         section = raw.get(role, {})
@@ -278,7 +301,11 @@ def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, An
             raise ConfigError(f"{role}: expected a table")
         name = DRIVER["driver"].check(f"{role}.driver", section.get("driver", "sim"))
         schema[role] = _driver_schema(role, name)
-    cfg = _validate(schema, raw, "")
+    return schema
+
+
+def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, Any]:
+    cfg = _validate(_schema_for(raw), raw, "")
     cfg["_source"] = str(source) if source else ""
     cfg["_base_dir"] = str(source.parent) if source else ""
     _cross_checks(cfg)

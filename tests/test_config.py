@@ -110,3 +110,25 @@ def test_defaults_resolve_the_paper_scenario():
     assert cfg["controller"]["kind"] == "sta_do"
     with pytest.raises(ConfigError):
         load_config(None, ["loop.clock=sundial"])
+
+
+@pytest.mark.parametrize(("override", "section", "key", "expected"), [
+    ("controller.ntsm.velocity=true", "controller", "ntsm", {"velocity": "true"}),
+    ("controller.ntsm.velocity=\"true\"", "controller", "ntsm", {"velocity": "true"}),
+    ("record.path=2026", "record", "path", "2026"),
+])
+def test_bare_word_for_a_string_key_is_the_string(override: str, section: str, key: str,
+                                                   expected: object):
+    # issue 12 item 11: a bare word TOML reads as bool/int is the word for a str-typed key
+    cfg = load_config(None, [override])
+    got = cfg[section][key]
+    if isinstance(expected, dict):
+        assert {k: got[k] for k in expected} == expected
+    else:
+        assert got == expected
+
+
+def test_a_bare_word_does_not_become_a_string_for_other_types():
+    with pytest.raises(ConfigError, match="expected bool"):
+        load_config(None, ["record.enabled=1"])
+    assert load_config(None, ["record.enabled=false"])["record"]["enabled"] is False
