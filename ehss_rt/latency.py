@@ -47,6 +47,7 @@ class _IdleIO:
 
 class _Zero:
     base_m = 0.0
+    rate_mps = 0.0
 
     def at(self, t_s: float) -> float:
         return 0.1

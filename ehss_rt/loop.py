@@ -179,7 +179,11 @@ class Loop:
             sample = sensor.read()  # read
             t1 = perf()
             ref_m = ref.at(t_s - self.t_enable_s)  # control
-            u_cmd = ctrl.step(ref_m, sample.position_m, sample.velocity_mps) if sup.live else 0.0
+            if sup.live:
+                ctrl.reference_rate_mps = ref.rate_mps
+                u_cmd = ctrl.step(ref_m, sample.position_m, sample.velocity_mps)
+            else:
+                u_cmd = 0.0
             t2 = perf()
             if inject is not None:
                 inject(k)
@@ -194,6 +198,7 @@ class Loop:
                 sup.valve_failed(k, t_s, valve.fault)
                 flags |= FLAG_WRITE_FAILED
             u_applied = u_out if live else 0.0
+            ctrl.u_applied_v = u_applied  # the observer's known input is what the valve got
             t4 = perf()
             if k == sup.enable_cycle:
                 self._on_enable(t_s, sample.position_m)

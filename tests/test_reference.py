@@ -71,3 +71,67 @@ def test_bad_csv_profiles_are_config_errors(tmp_path: Path, text: str):
     cfg = load_config(None, ["reference.kind=csv", f"reference.file={str(path)!r}"])
     with pytest.raises(ConfigError):
         make_reference(cfg["reference"])
+
+
+def _numeric_rate(ref, t: float, h: float = 1e-6) -> float:
+    """Central difference of at(): an independent check of the generator's own rate."""
+    return (ref.at(t + h) - ref.at(t - h)) / (2.0 * h)
+
+
+@given(t=st.floats(0.01, 100))
+def test_rates_of_step_and_pulse_are_zero_away_from_the_jump(t: float):
+    for ref in (Step(0.1, 0.0, 0.0), Pulse(0.1, 10.0, 20.0, 0.0, 0.0)):
+        ref.base_m = 0.05
+        ref.at(t)
+        assert ref.rate_mps == 0.0
+
+
+def test_ramp_rate_is_its_slope_while_it_travels():
+    ref = Ramp(0.02, 0.1, 0.0, 1.0)
+    ref.base_m = 0.05
+    for t, rate in ((0.5, 0.0), (2.0, 0.02), (5.9, 0.02), (6.1, 0.0), (100.0, 0.0)):
+        ref.at(t)
+        assert ref.rate_mps == pytest.approx(rate), t
+        assert ref.rate_mps == pytest.approx(_numeric_rate(ref, t), abs=1e-7), t
+    down = Ramp(-0.01, 0.05, 0.0, 0.0)
+    down.base_m = 0.1
+    down.at(1.0)
+    assert down.rate_mps == pytest.approx(-0.01)
+
+
+@given(t=st.floats(0.001, 50))
+def test_sine_rate_is_the_analytic_derivative(t: float):
+    ref = Sine(0.01, 4.0, 0.0, 0.0)
+    ref.base_m = 0.1
+    ref.at(t)
+    rate = ref.rate_mps
+    assert rate == pytest.approx(0.01 * (2 * math.pi / 4.0) * math.cos(2 * math.pi * t / 4.0),
+                                 abs=1e-12)
+    assert rate == pytest.approx(_numeric_rate(ref, t), abs=1e-8)
+
+
+def test_csv_rate_is_the_segment_slope_or_the_velocity_column(tmp_path: Path):
+    path = tmp_path / "p.csv"
+    path.write_text("t_s,position_m\n0,0\n1,0.02\n3,0.02\n4,0\n")
+    ref = make_reference(load_config(None, ["reference.kind=csv",
+                                            f"reference.file={str(path)!r}"])["reference"])
+    ref.base_m = 0.1
+    for t, rate in ((0.5, 0.02), (2.0, 0.0), (3.5, -0.02), (10.0, 0.0)):
+        ref.at(t)
+        assert ref.rate_mps == pytest.approx(rate), t
+    path.write_text("t_s,position_m,velocity_m_per_s\n0,0,0\n1,0.01,0.02\n2,0.02,0\n")
+    ref = make_reference(load_config(None, ["reference.kind=csv",
+                                            f"reference.file={str(path)!r}"])["reference"])
+    ref.base_m = 0.0
+    ref.at(0.5)
+    assert ref.rate_mps == pytest.approx(0.01)  # the column, interpolated
+    ref.at(1.5)
+    assert ref.rate_mps == pytest.approx(0.01)
+
+
+def test_csv_velocity_column_on_some_rows_only_is_a_config_error(tmp_path: Path):
+    path = tmp_path / "p.csv"
+    path.write_text("0,0,0\n1,0.01\n")
+    cfg = load_config(None, ["reference.kind=csv", f"reference.file={str(path)!r}"])
+    with pytest.raises(ConfigError, match="every row"):
+        make_reference(cfg["reference"])

@@ -2,7 +2,19 @@
 
 Every law: constructor (gains, ``dt_s``, ``u_max_v``), ``reset()``,
 ``step(reference_m, position_m, velocity_mps=nan) -> volts`` (limited to +-u_max_v), plain-float
-attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none).
+attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none), and two
+plain-float inputs the loop sets every cycle (attribute stores: no call, no allocation):
+
+- ``reference_rate_mps`` before ``step``: the reference's own derivative (NTSM's e' = x' -
+  x_ref', Eq. 43);
+- ``u_applied_v`` after the write: the command the valve was given this cycle (after the
+  supervisor's ramp, clamp and slew, 0 V while held or in a dry run), the disturbance
+  observer's known input in the next cycle (Eq. 41).  ``step`` leaves its own command
+  there, for a law stepped without a loop.
+
+``u_max_v`` is the one command limit the runner resolves (the smallest of
+``safety.u_max_v`` and the valve driver's ``limit_v``), so the anti-windup knows the limit the
+valve really has.
 
 ``make_controller(cfg, dt_s, u_max_v)`` builds one from the resolved ``[controller]`` section::
 

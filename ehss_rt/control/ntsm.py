@@ -1,7 +1,12 @@
 """STA on the non-singular terminal sliding surface (paper Eq. 43, 44).
 
-    s2 = e + beta1 sgn(e') |e'|^(5/3),   e = x - x_ref, e' = x'  (step reference: x_ref' = 0)
+    s2 = e + beta1 sgn(e') |e'|^(5/3),   e = x - x_ref,  e' = x' - x_ref'
     u2 = -k3 |s2|^(1/2) sgn(s2) - k4 int sgn(s2) dt
+
+x_ref' is the reference's own derivative, which the loop sets in ``reference_rate_mps``
+before each step (ehss_rt.reference: 0 for a step, the slope of a ramp, A w cos(w t) for a
+sine, the profile's slope or velocity column for a CSV profile).  Left at 0 (a law stepped on
+its own), the surface is the step-reference one, e' = x'.
 
 The paper writes e'^(5/3); for e' < 0 that is read as the odd power sgn(e')|e'|^(5/3) (a
 negative float is never raised to a fractional power).  e' comes from the Levant
@@ -37,6 +42,8 @@ class NtsmSta:
         "e_m",
         "velocity_est_mps",
         "rho_hat",
+        "reference_rate_mps",
+        "u_applied_v",
     )
 
     def __init__(
@@ -63,6 +70,7 @@ class NtsmSta:
         self.velocity = velocity
         self._true_velocity = velocity == "true"
         self.rho_hat = nan
+        self.reference_rate_mps = 0.0  # set by the loop before step: d(x_ref)/dt
         self.reset()
 
     def reset(self) -> None:
@@ -71,6 +79,7 @@ class NtsmSta:
         self.s = 0.0
         self.e_m = 0.0
         self.velocity_est_mps = nan
+        self.u_applied_v = 0.0  # set by the loop after the write (unused by this law)
 
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         if self._true_velocity:
@@ -80,6 +89,7 @@ class NtsmSta:
             self.velocity_est_mps = xdot
         e = position_m - reference_m
         self.e_m = e
-        s2 = e + self.beta1 * copysign(abs(xdot) ** _FIVE_THIRDS, xdot)  # Eq. 43
+        edot = xdot - self.reference_rate_mps
+        s2 = e + self.beta1 * copysign(abs(edot) ** _FIVE_THIRDS, edot)  # Eq. 43
         self.s = s2
         return self.sta.update(s2, 0.0)  # Eq. 44

@@ -12,7 +12,8 @@ from math import nan
 
 
 class OpenLoopSteps:
-    __slots__ = ("u_v", "hold_cycles", "rest_cycles", "k", "s", "velocity_est_mps", "rho_hat")
+    __slots__ = ("u_v", "hold_cycles", "rest_cycles", "k", "s", "velocity_est_mps", "rho_hat",
+                 "reference_rate_mps", "u_applied_v")
 
     def __init__(self, u_v: float, hold_s: float, rest_s: float, dt_s: float) -> None:
         self.u_v = u_v
@@ -21,6 +22,8 @@ class OpenLoopSteps:
         self.s = nan
         self.velocity_est_mps = nan
         self.rho_hat = nan
+        self.reference_rate_mps = 0.0  # set by the loop (unused)
+        self.u_applied_v = 0.0  # set by the loop after the write (unused)
         self.k = 0
 
     def reset(self) -> None:

@@ -46,6 +46,8 @@ class Pid:
         "s",
         "velocity_est_mps",
         "rho_hat",
+        "reference_rate_mps",
+        "u_applied_v",
     )
 
     def __init__(
@@ -75,6 +77,8 @@ class Pid:
         self._a = 1.0 - exp(-self.dt_s / self.tf_s)
         self._inv_tf = 1.0 / self.tf_s
         self.rho_hat = nan
+        self.reference_rate_mps = 0.0  # set by the loop (unused)
+        self.u_applied_v = 0.0  # set by the loop after the write (unused)
         self.reset()
 
     def reset(self) -> None:

@@ -71,6 +71,8 @@ class SuperTwisting:
         "saturated",
         "velocity_est_mps",
         "rho_hat",
+        "reference_rate_mps",
+        "u_applied_v",
     )
 
     def __init__(
@@ -103,6 +105,8 @@ class SuperTwisting:
         self._hk1 = self.dt_s * self.k1
         self.velocity_est_mps = nan
         self.rho_hat = nan
+        self.reference_rate_mps = 0.0  # set by the loop (unused: s = e, Eq. 34)
+        self.u_applied_v = 0.0  # set by the loop after the write (unused)
         self.reset()
 
     def reset(self) -> None:

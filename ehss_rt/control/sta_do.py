@@ -1,15 +1,22 @@
 """STA with disturbance observer (paper Eq. 39, 41, 42), two forms.
 
+The observer's known input u_(k-1) is the command the valve was given in the previous cycle,
+``u_applied_v``, which the loop sets after every write: after the supervisor's start-up ramp,
+clamp, slew limit and stop ramp, and 0 V while the valve is held (start-up gating, a dry
+run).  Feeding the law's own command instead would make the observer take a command the
+valve never got for a disturbance (rho_hat = -b0 u in a dry run).  Stepped on its own (no
+loop reporting), ``step`` leaves its own limited command there, as the previous behaviour.
+
 ``form="paper"`` (faithful): the plant is taken as dx5/dt = u + x5 + rho_d with unit input gain
 (Eq. 39); x5' comes from the Levant differentiator (Eq. 40, 41) and, because Eq. 42 would be an
-algebraic loop at a fixed sample time, the previous sample's (limited) command is used::
+algebraic loop at a fixed sample time, the previous sample's applied command is used::
 
     rho_hat_d = xdot_hat - x - u_(k-1)                                     (Eq. 41)
     u_k = u_sta,k - (x + rho_hat_d) = u_sta,k + u_(k-1) - xdot_hat          (Eq. 42)
 
 On the rig the gain from u to x_l' is ~0.02 m/s/V, not 1, so rho_hat_d ~ -u and Eq. 42 feeds
 u back on itself with gain ~1 per sample: the loop runs away to the +-u_max limit
-(see /work/shared/notes/model-findings.md, section 3).  Kept because it is the paper's law.
+(docs/fidelity.md).  Kept because it is the paper's law.
 
 ``form="practical"``: nominal input gain b0 and a first-order low-pass filter::
 
@@ -77,7 +84,8 @@ class StaDo:
         "velocity_est_mps",
         "rho_hat",
         "rho_raw",
-        "u_prev_v",
+        "u_applied_v",
+        "reference_rate_mps",
     )
 
     def __init__(
@@ -109,6 +117,7 @@ class StaDo:
         self.w_q_rad_s = float(w_q_rad_s)
         self._a = 1.0 - exp(-self.w_q_rad_s * self.dt_s)
         self._inv_b0 = 1.0 / self.b0
+        self.reference_rate_mps = 0.0  # set by the loop (unused: s = e, Eq. 34)
         self.reset()
 
     def reset(self) -> None:
@@ -118,7 +127,7 @@ class StaDo:
         self.velocity_est_mps = nan
         self.rho_hat = 0.0
         self.rho_raw = 0.0
-        self.u_prev_v = 0.0
+        self.u_applied_v = 0.0  # the valve's command of the previous cycle (set by the loop)
 
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         xdot = self.diff.step(position_m)  # Eq. 40
@@ -126,16 +135,16 @@ class StaDo:
         s = position_m - reference_m  # Eq. 34
         self.s = s
         if self._paper:
-            rho = xdot - position_m - self.u_prev_v  # Eq. 41
+            rho = xdot - position_m - self.u_applied_v  # Eq. 41
             self.rho_raw = rho
             self.rho_hat = rho
             offset = -(position_m + rho)  # Eq. 42
         else:
-            rho = xdot - self.b0 * self.u_prev_v  # Eq. 41 with nominal input gain b0
+            rho = xdot - self.b0 * self.u_applied_v  # Eq. 41 with nominal input gain b0
             self.rho_raw = rho
             rho_f = self.rho_hat + self._a * (rho - self.rho_hat)
             self.rho_hat = rho_f
             offset = -rho_f * self._inv_b0  # Eq. 42 with b0
         u = self.sta.update(s, offset)
-        self.u_prev_v = u
+        self.u_applied_v = u  # until the loop reports what the valve got
         return u

@@ -52,3 +52,26 @@ def test_true_mode_nan_velocity_falls_back_to_error() -> None:
 def test_rejects_bad_velocity_source() -> None:
     with pytest.raises(ValueError):
         NtsmSta(10.0, 0.008, 1.0, 1e-3, velocity="estimated")
+
+
+def test_perfect_ramp_tracking_is_on_the_surface():
+    """e = 0 and e' = x' - x_ref' = 0 on a ramp tracked exactly: s2 = 0 (Eq. 43).
+
+    With e' = x' (the step-only form) s2 would be beta1 * 0.01^(5/3) = 4.6e-4."""
+    c = NtsmSta(10.0, 0.008, 1.0, 1e-3, velocity="true")
+    c.reference_rate_mps = 0.01
+    for k in range(100):
+        x = 0.05 + 0.01 * k * 1e-3
+        c.step(x, x, 0.01)
+        assert c.s == 0.0
+
+
+def test_perfect_ramp_tracking_with_the_differentiator_converges_to_the_surface():
+    c = NtsmSta(10.0, 0.008, 1.0, 1e-3)
+    c.reference_rate_mps = 0.01
+    for k in range(3000):
+        x = 0.05 + 0.01 * k * 1e-3
+        c.step(x, x)
+    # The differentiator is exact on a ramp (f'' = 0) after its transient: |s2| far below
+    # the 4.6e-4 of the step-only surface.
+    assert abs(c.s) < 1e-8

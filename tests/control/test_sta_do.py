@@ -32,7 +32,7 @@ def test_practical_observer_recursion() -> None:
     shadow = SuperTwisting(4.7, 0.01, dt)
     x = 0.05
     for k in range(2000):
-        rho_f_prev, u_prev = c.rho_hat, c.u_prev_v
+        rho_f_prev, u_prev = c.rho_hat, c.u_applied_v
         u = c.step(0.15, x)
         assert c.rho_raw == pytest.approx(c.velocity_est_mps - b0 * u_prev, rel=1e-12, abs=1e-15)
         assert c.rho_hat == pytest.approx(
@@ -96,5 +96,19 @@ def test_reset_and_attributes() -> None:
     assert isfinite(c.velocity_est_mps) and isfinite(c.rho_hat)
     assert type(c.s) is float and type(c.rho_hat) is float
     c.reset()
-    assert c.u_prev_v == 0.0 and c.rho_hat == 0.0 and c.sta.v == 0.0
+    assert c.u_applied_v == 0.0 and c.rho_hat == 0.0 and c.sta.v == 0.0
     assert np.isnan(c.velocity_est_mps)
+
+
+@pytest.mark.parametrize("form", ["practical", "paper"])
+def test_known_input_is_the_reported_applied_command(form: str) -> None:
+    """Eq. 41's u_(k-1) is what the loop reports in u_applied_v, not the law's own command."""
+    b0 = 0.008
+    c = StaDo(4.7, 0.01, 1e-3, form=form, b0=b0)
+    u_own = c.step(0.15, 0.05)
+    assert u_own > 1.0
+    c.u_applied_v = 0.25  # e.g. the start-up ramp let a sixth of it through
+    c.step(0.15, 0.05)
+    gain = 1.0 if form == "paper" else b0
+    pos = 0.05 if form == "paper" else 0.0
+    assert c.rho_raw == pytest.approx(c.velocity_est_mps - pos - gain * 0.25, rel=1e-12)
