@@ -21,6 +21,9 @@ from ehss_rt.schema import ConfigError, Key
 
 DEFAULT_CONFIG = "bench-sim.toml"
 
+# Sensors whose samples carry the load velocity (only the simulated plant knows it).
+VELOCITY_SENSORS = ("sim",)
+
 
 Schema = dict[str, "Key | Schema"]
 
@@ -332,6 +335,14 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     ref = cfg["reference"]
     if ref["kind"] == "csv" and not ref["file"]:
         raise ConfigError("reference.file: a CSV profile needs a file")
+    ctrl = cfg["controller"]
+    sensor = cfg["sensor"]["driver"]
+    if (ctrl["kind"] == "ntsm" and ctrl["ntsm"]["velocity"] == "true"
+            and sensor not in VELOCITY_SENSORS):
+        # Otherwise the law would get NaN, read it as 0 and silently become plain STA.
+        raise ConfigError(f"controller.ntsm.velocity: 'true' needs a sensor that reports the "
+                          f"load velocity (sensor.driver = 'sim'); {sensor!r} reports position "
+                          "only: use 'differentiator'")
 
 
 def public(cfg: Mapping[str, Any]) -> dict[str, Any]:

@@ -68,6 +68,40 @@ def default_recording_path(cfg: dict[str, Any]) -> Path:
     return path
 
 
+@dataclass(frozen=True)
+class CommandLimit:
+    """The one command limit of a run, resolved from the keys that each set a part of it."""
+
+    u_max_v: float  # the smallest clamp: safety.u_max_v, valve.limit_v
+    slew_v_per_s: float  # the tightest slew limit (0 = none): safety.slew_v_per_s, valve's
+    u_max_from: str
+    slew_from: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"u_max_v": self.u_max_v, "slew_v_per_s": self.slew_v_per_s,
+                "u_max_from": self.u_max_from, "slew_from": self.slew_from}
+
+
+def command_limit(cfg: dict[str, Any]) -> CommandLimit:
+    """One clamp and one slew limit for the law's anti-windup and the supervisor.
+
+    ``safety.u_max_v`` and ``safety.slew_v_per_s`` are the supervisor's; a valve driver may
+    have its own (the DHZO driver's ``valve.limit_v``, ``valve.slew_v_per_s``). The valve
+    gets the tightest of them, so that one is the limit: a law that integrated against a
+    wider one would wind up while the valve sits at its own clamp.
+    """
+    safety, valve = cfg["safety"], cfg["valve"]
+    u_max, u_from = float(safety["u_max_v"]), "safety.u_max_v"
+    valve_limit = valve.get("limit_v")
+    if valve_limit is not None and float(valve_limit) < u_max:
+        u_max, u_from = float(valve_limit), "valve.limit_v"
+    slews = [(float(v), key) for v, key in ((safety["slew_v_per_s"], "safety.slew_v_per_s"),
+                                             (valve.get("slew_v_per_s"), "valve.slew_v_per_s"))
+             if v]
+    slew, slew_from = min(slews) if slews else (0.0, "")
+    return CommandLimit(u_max, slew, u_from, slew_from)
+
+
 def make_drivers(cfg: dict[str, Any]) -> tuple[Any, Any]:
     """The sensor and the valve; the simulated plant is one object serving both roles."""
     s_name, v_name = cfg["sensor"]["driver"], cfg["valve"]["driver"]
@@ -90,6 +124,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
 
     loop_cfg = cfg["loop"]
     dt_s = 1.0 / loop_cfg["rate_hz"]
+    limit = command_limit(cfg)
     controller_cfg = cfg["controller"]
     if controller is None and controller_cfg["kind"] == "sta_do" and (
             controller_cfg["do"]["b0"] is None):
@@ -102,14 +137,16 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0}}
     try:
         if controller is None:
-            controller = make_controller(controller_cfg, dt_s, cfg["safety"]["u_max_v"])
+            controller = make_controller(controller_cfg, dt_s, limit.u_max_v)
         reference = make_reference(cfg["reference"], cfg.get("_base_dir", ""))
         sensor, valve = make_drivers(cfg)
     except ValueError as exc:  # a value the schema admits but the part refuses
         raise ConfigError(str(exc).splitlines()[0]) from None
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
-    supervisor = Supervisor(cfg["safety"], dt_s, valve, hold_valve=dry_run)
+    supervisor = Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,
+                             "slew_v_per_s": limit.slew_v_per_s}, dt_s, valve,
+                            hold_valve=dry_run)
     clock = rt.VirtualClock() if loop_cfg["clock"] == "virtual" else rt.RealClock(
         int(loop_cfg["spin_us"] * 1000))
 
@@ -136,7 +173,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         "config": public(cfg), "versions": package_versions(), "dry_run": dry_run,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
         "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
-        "controller_resolved": controller_cfg,
+        "controller_resolved": controller_cfg, "command_limit": limit.as_dict(),
     }
     rt_status = rt.RtStatus()
     stats: LoopStats
