@@ -54,6 +54,11 @@ PLANT = {
                  choices=("full", "interval")),
     "front_end": Key(str, "amplifier", "amplifier: DHZO current loop; coil: Eq. 8 (paper)",
                      choices=("amplifier", "coil")),
+    "force": Key(str, "two_solenoid", "solenoid force: two_solenoid, sign(i) i^2 (a 4/3 "
+                 "valve); paper: i^2 as Eq. 9 (one way)", choices=("two_solenoid", "paper")),
+    "pressure_dynamics": Key(str, "chambers", "full model: chambers, Eq. 13/14 per chamber; "
+                             "paper: Eq. 17/22d as printed (two sign slips)",
+                             choices=("chambers", "paper")),
     "parameters": Key(str, "plant-paper.toml", "physical parameters file"),
     "substeps": Key(int, 4, "RK4 substeps per control period", min=1, max=1000),
     "initial_position_m": Key(float, 0.05, "load position at start", "m", min=0.0, max=0.3),

@@ -134,6 +134,9 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             b0 = identify_input_gain({**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")})
         except ValueError as exc:
             raise ConfigError(str(exc).splitlines()[0]) from None
+        if not b0 > 0.0:  # e.g. the one-way force of Eq. 9: both steps move the load out
+            raise ConfigError(f"controller.do.b0: the open-loop test on the configured plant "
+                              f"gives {b0:.3g} m/s/V, no gain both ways; set controller.do.b0")
         controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0}}
     try:
         if controller is None:

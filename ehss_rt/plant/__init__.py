@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from ehss_rt.plant.full import FRONT_ENDS, FullPlant
+from ehss_rt.plant.full import FORCES, FRONT_ENDS, PRESSURE_DYNAMICS, FullPlant
 from ehss_rt.plant.interval import IntervalPlant
 from ehss_rt.plant.params import (
     LAND_REL_TOL,
@@ -40,6 +40,8 @@ MODELS: tuple[str, ...] = ("full", "interval")
 PLANT_DEFAULTS: dict[str, Any] = {
     "model": "full",
     "front_end": "amplifier",
+    "force": "two_solenoid",
+    "pressure_dynamics": "chambers",
     "parameters": "plant-paper.toml",
     "substeps": 4,
     "initial_position_m": 0.05,
@@ -77,6 +79,11 @@ def resolve_plant_config(
         raise ValueError(
             f"[plant] front_end must be one of {FRONT_ENDS}, got {merged['front_end']!r}"
         )
+    if merged["force"] not in FORCES:
+        raise ValueError(f"[plant] force must be one of {FORCES}, got {merged['force']!r}")
+    if merged["pressure_dynamics"] not in PRESSURE_DYNAMICS:
+        raise ValueError(f"[plant] pressure_dynamics must be one of {PRESSURE_DYNAMICS}, "
+                         f"got {merged['pressure_dynamics']!r}")
     params = load_params(str(merged["parameters"]), base_dir)
     if merged["i_fs_a"] is None:
         merged["i_fs_a"] = params.i_fs
@@ -106,15 +113,16 @@ def make_plant(
     cfg, params = resolve_plant_config(plant_cfg, base_dir)
     common: dict[str, Any] = {
         "front_end": cfg["front_end"],
+        "force": cfg["force"],
         "substeps": cfg["substeps"],
         "initial_position_m": cfg["initial_position_m"],
         "initial_p2_fraction": cfg["initial_p2_fraction"],
         "i_fs_a": cfg["i_fs_a"],
         "tau_s": cfg["tau_s"],
     }
-    if cfg["model"] == "interval":
+    if cfg["model"] == "interval":  # Eq. 23d is already the paper's (see interval.py)
         return IntervalPlant(params, coefficients=cfg["coefficients"], seed=cfg["seed"], **common)
-    return FullPlant(params, **common)
+    return FullPlant(params, pressure_dynamics=cfg["pressure_dynamics"], **common)
 
 
 def model_report(

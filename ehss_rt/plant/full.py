@@ -1,13 +1,23 @@
 """The full 7-state EHSS plant (Eq. 8, 12, 13, 14, 19-21), integrated by fixed-step RK4.
 
 State: coil current i, spool x_s and x_s', chamber pressures p1 and p2, load x_l and x_l'.
-p1 and p2 are integrated separately with Eq. 13/14 rather than through Eq. 17/22d, which
-carries two sign slips and needs p1, p2 anyway (see shared/notes/model-findings.md).
 
-Physics beyond the paper's printed model, all from the notes:
+The paper's own forms are selectable beside the ones that work (docs/fidelity.md):
 
-* The spool force is sign(i) i^2 N^2 R1 / (2 R_l^2): the DHZO is a 4/3 valve with two
-  solenoids, so a negative current pushes the spool the other way (Eq. 12 with i|i|).
+* ``force``: ``"two_solenoid"`` (default), sign(i) i^2 N^2 R1 / (2 R_l^2): the DHZO is a 4/3
+  valve with two solenoids, so a negative current pushes the spool the other way (Eq. 12
+  with i|i|). ``"paper"``: i^2 as Eq. 9 prints it, one way only: a negative command still
+  opens the valve towards extension, and the closed loop runs away once the current turns
+  negative.
+* ``pressure_dynamics``: ``"chambers"`` (default), p1 by Eq. 13 and p2 by Eq. 14, so
+  d(p1 - n p2)/dt is Eq. 16 worked out correctly (the q2 and n A_b/(v2 + v_p2) terms
+  added). ``"paper"``: d(p1 - n p2)/dt is Eq. 17 / 22d as printed, with both sign slips.
+  Eq. 22d needs p1 and p2 themselves (sqrt(p_s - p1), sqrt(p2)), which its 6-state vector
+  does not hold; p1 is kept by Eq. 13 and p2 = (p1 - dp) / n, which makes chamber 2 run
+  Eq. 14 negated (its pressure falls as oil flows in). Implemented as exactly that.
+
+Physics beyond the paper's printed model:
+
 * Orifice flows exist for both spool directions: x_s > 0 connects supply -> chamber 1 and
   chamber 2 -> tank; x_s < 0 connects chamber 1 -> tank and supply -> chamber 2.
 * Front end "coil": u is the coil voltage (Eq. 8). Front end "amplifier": the valve's
@@ -44,9 +54,14 @@ import math
 
 from ehss_rt.plant.params import PlantParams
 
-__all__ = ["DP_REG_PA", "FRONT_ENDS", "FullPlant", "AMP_INPUT_LIMIT_V"]
+__all__ = ["DP_REG_PA", "FORCES", "FRONT_ENDS", "PRESSURE_DYNAMICS", "FullPlant",
+           "AMP_INPUT_LIMIT_V"]
 
 FRONT_ENDS: tuple[str, ...] = ("amplifier", "coil")
+# Solenoid force: sign(i) i^2 (two solenoids, a 4/3 valve) or i^2 as Eq. 9 prints it.
+FORCES: tuple[str, ...] = ("two_solenoid", "paper")
+# d(p1 - n p2)/dt: Eq. 13 and 14 per chamber, or Eq. 17 / 22d with its two sign slips.
+PRESSURE_DYNAMICS: tuple[str, ...] = ("chambers", "paper")
 
 # Transition pressure of the regularised orifice law: 0.03 % of p_s, far below any
 # operating pressure drop, large enough to keep the slope at dp = 0 benign for RK4.
@@ -62,6 +77,8 @@ class FullPlant:
     __slots__ = (
         "params",
         "front_end",
+        "force",
+        "pressure_dynamics",
         "substeps",
         "nominal_dt_s",
         "initial_position_m",
@@ -69,6 +86,7 @@ class FullPlant:
         "i_fs_a",
         "tau_s",
         "_amp",
+        "_signed",
         "_inv_h_max",
         "_c",
         "i",
@@ -90,9 +108,16 @@ class FullPlant:
         i_fs_a: float = 0.2,
         tau_s: float = 0.01,
         nominal_dt_s: float = 1e-3,
+        force: str = "two_solenoid",
+        pressure_dynamics: str = "chambers",
     ) -> None:
         if front_end not in FRONT_ENDS:
             raise ValueError(f"front_end must be one of {FRONT_ENDS}, got {front_end!r}")
+        if force not in FORCES:
+            raise ValueError(f"force must be one of {FORCES}, got {force!r}")
+        if pressure_dynamics not in PRESSURE_DYNAMICS:
+            raise ValueError(f"pressure_dynamics must be one of {PRESSURE_DYNAMICS}, "
+                             f"got {pressure_dynamics!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         if not 0.0 <= initial_position_m <= params.stroke:
@@ -112,6 +137,9 @@ class FullPlant:
         self.i_fs_a = float(i_fs_a)
         self.tau_s = float(tau_s)
         self._amp = front_end == "amplifier"
+        self.force = force
+        self._signed = force == "two_solenoid"
+        self.pressure_dynamics = pressure_dynamics
         self._inv_h_max = substeps / self.nominal_dt_s
         p = params
         n2 = p.N * p.N
@@ -139,6 +167,9 @@ class FullPlant:
             1.0 / self.tau_s,  # 19
             p.x_s_max,  # 20
             p.stroke,  # 21
+            # 22: Eq. 14's beta, or -beta for Eq. 17/22d as printed: with p1 by Eq. 13,
+            # d(p1 - n p2)/dt equals Eq. 17 exactly when chamber 2 runs Eq. 14 negated.
+            p.beta if pressure_dynamics == "chambers" else -p.beta,
         )
         self.reset()
 
@@ -183,7 +214,8 @@ class FullPlant:
         step() inlines exactly this; tests/plant checks that the two agree.
         """
         (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, _, _) = self._c  # fmt: skip
+         inv_ml, kamp, inv_tau, _, _, beta2) = self._c  # fmt: skip
+        signed = self._signed
         i, xs, vs, p1, p2, xl, vl = state
         rl = r2 - r1 * xs  # Eq. 2
         if self._amp:
@@ -194,7 +226,7 @@ class FullPlant:
             di = (kamp * u - i) * inv_tau
         else:
             di = rl * inv_n2 * (u - i * r - i * r1n2 / (rl * rl) * vs)  # Eq. 8
-        dvs = cf * i * abs(i) / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12, signed force
+        dvs = cf * i * (abs(i) if signed else i) / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12
         if xs >= 0.0:
             d1 = ps - p1  # supply -> chamber 1
             d2 = p2  # chamber 2 -> tank
@@ -204,7 +236,7 @@ class FullPlant:
         q1 = cq * xs * d1 / math.sqrt(math.sqrt(d1 * d1 + dp2reg))
         q2 = cq * xs * d2 / math.sqrt(math.sqrt(d2 * d2 + dp2reg))
         dp1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-        dp2 = beta * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
+        dp2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14 (negated: Eq. 17)
         dvl = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 19-20
         return (di, vs, dvs, dp1, dp2, vl, dvl)
 
@@ -217,9 +249,10 @@ class FullPlant:
         hh = 0.5 * h
         h6 = h / 6.0
         (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, xsmax, stroke) = self._c  # fmt: skip
+         inv_ml, kamp, inv_tau, xsmax, stroke, beta2) = self._c  # fmt: skip
         sqrt = math.sqrt
         amp = self._amp
+        signed = self._signed
         u = valve_volts
         if amp:
             if u > AMP_INPUT_LIMIT_V:
@@ -244,7 +277,7 @@ class FullPlant:
                 k1i = (iref - i) * inv_tau
             else:
                 k1i = rl * inv_n2 * (u - i * r - i * r1n2 / rl2 * vs)  # Eq. 8
-            k1v = cf * i * abs(i) / rl2 - a5 * vs - a6 * xs  # Eq. 12
+            k1v = cf * i * (abs(i) if signed else i) / rl2 - a5 * vs - a6 * xs  # Eq. 12
             if xs >= 0.0:
                 d1 = ps - p1
                 d2 = p2
@@ -254,7 +287,7 @@ class FullPlant:
             q1 = cq * xs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
             q2 = cq * xs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
             k1p1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-            k1p2 = beta * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
+            k1p2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
             k1a = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
             k1x = vs
             k1l = vl
@@ -272,7 +305,7 @@ class FullPlant:
                 k2i = (iref - si) * inv_tau
             else:
                 k2i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k2v = cf * si * abs(si) / rl2 - a5 * svs - a6 * sxs
+            k2v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
             if sxs >= 0.0:
                 d1 = ps - sp1
                 d2 = sp2
@@ -282,7 +315,7 @@ class FullPlant:
             q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
             q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
             k2p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k2p2 = beta * (ab * svl - q2) / (v20 - ab * sxl)
+            k2p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k2a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
             k2x = svs
             k2l = svl
@@ -300,7 +333,7 @@ class FullPlant:
                 k3i = (iref - si) * inv_tau
             else:
                 k3i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k3v = cf * si * abs(si) / rl2 - a5 * svs - a6 * sxs
+            k3v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
             if sxs >= 0.0:
                 d1 = ps - sp1
                 d2 = sp2
@@ -310,7 +343,7 @@ class FullPlant:
             q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
             q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
             k3p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k3p2 = beta * (ab * svl - q2) / (v20 - ab * sxl)
+            k3p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k3a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
             k3x = svs
             k3l = svl
@@ -328,7 +361,7 @@ class FullPlant:
                 k4i = (iref - si) * inv_tau
             else:
                 k4i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k4v = cf * si * abs(si) / rl2 - a5 * svs - a6 * sxs
+            k4v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
             if sxs >= 0.0:
                 d1 = ps - sp1
                 d2 = sp2
@@ -338,7 +371,7 @@ class FullPlant:
             q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
             q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
             k4p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k4p2 = beta * (ab * svl - q2) / (v20 - ab * sxl)
+            k4p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k4a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
             # k4x = svs and k4l = svl are used directly below.
             # ---- combine

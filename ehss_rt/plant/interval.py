@@ -3,9 +3,12 @@
 State (Eq. 23): x1 = i, x2 = x_s, x3 = x_s', x4 = dp = p1 - n p2, x5 = x_l, x6 = x_l'.
 
 Differences from the printed Eq. 23, each for the reason given in FullPlant's module notes:
-the spool force is signed, a4 x1|x1| (23c); front end "amplifier" replaces 23a by the
+the spool force is signed, a4 x1|x1| (23c; ``force = "paper"`` gives 23c's a4 x1^2 as
+printed); front end "amplifier" replaces 23a by the
 current-loop lag di/dt = (i_fs*u/10 - i)/tau; the same hard stops apply, and dp is kept in
-[-n p_s, p_s], the range p1, p2 in [0, p_s] allow.
+[-n p_s, p_s], the range p1, p2 in [0, p_s] allow. 23d is the paper's: a7 and a8 are its
+intervals, computed with Eq. 17's printed formulas, so ``pressure_dynamics`` (a FullPlant
+option) has nothing to change here.
 
 Coefficients. The uncertain a1..a4, a7, a8 are taken from a box (the paper's Remark II
 intervals unless another box is given):
@@ -26,7 +29,7 @@ from __future__ import annotations
 
 import random
 
-from ehss_rt.plant.full import AMP_INPUT_LIMIT_V, FRONT_ENDS
+from ehss_rt.plant.full import AMP_INPUT_LIMIT_V, FORCES, FRONT_ENDS
 from ehss_rt.plant.params import PAPER_INTERVALS, PlantParams
 
 __all__ = ["IntervalPlant", "UNCERTAIN", "select_coefficients"]
@@ -75,6 +78,7 @@ class IntervalPlant:
     __slots__ = (
         "params",
         "front_end",
+        "force",
         "substeps",
         "nominal_dt_s",
         "initial_position_m",
@@ -85,6 +89,7 @@ class IntervalPlant:
         "selection",
         "seed",
         "_amp",
+        "_signed",
         "_inv_h_max",
         "_c",
         "i",
@@ -108,9 +113,12 @@ class IntervalPlant:
         seed: int | None = 0,
         box: dict[str, tuple[float, float]] | None = None,
         nominal_dt_s: float = 1e-3,
+        force: str = "two_solenoid",
     ) -> None:
         if front_end not in FRONT_ENDS:
             raise ValueError(f"front_end must be one of {FRONT_ENDS}, got {front_end!r}")
+        if force not in FORCES:
+            raise ValueError(f"force must be one of {FORCES}, got {force!r}")
         if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
             raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
         if not 0.0 <= initial_position_m <= params.stroke:
@@ -137,6 +145,8 @@ class IntervalPlant:
             PAPER_INTERVALS if box is None else box, coefficients, seed
         )
         self._amp = front_end == "amplifier"
+        self.force = force
+        self._signed = force == "two_solenoid"
         self._inv_h_max = substeps / self.nominal_dt_s
         a = self.coefficients
         self._c = (
@@ -186,6 +196,7 @@ class IntervalPlant:
         """Right-hand side of Eq. 23 at `state`, without the stops (reference solvers)."""
         a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, kamp, inv_tau, _, _, _, _ = self._c
         x1, x2, x3, x4, _, x6 = state
+        signed = self._signed
         if self._amp:
             if u > AMP_INPUT_LIMIT_V:
                 u = AMP_INPUT_LIMIT_V
@@ -194,7 +205,7 @@ class IntervalPlant:
             d1 = (kamp * u - x1) * inv_tau
         else:
             d1 = a1 * u - a2 * x1 - a3 * x1 * x3  # 23a
-        d3 = a4 * x1 * abs(x1) - a5 * x3 - a6 * x2  # 23c, signed force
+        d3 = a4 * x1 * (abs(x1) if signed else x1) - a5 * x3 - a6 * x2  # 23c
         d4 = a7 * x2 - a8 * x6  # 23d
         d6 = a9 * x4 - a10 * x6  # 23f
         return (d1, x3, d3, d4, x6, d6)
@@ -210,6 +221,7 @@ class IntervalPlant:
         (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, kamp, inv_tau, xsmax, stroke, dpmin,
          dpmax) = self._c  # fmt: skip
         amp = self._amp
+        signed = self._signed
         u = valve_volts
         if amp:
             if u > AMP_INPUT_LIMIT_V:
@@ -233,7 +245,7 @@ class IntervalPlant:
             else:
                 k1a = a1u - a2 * x1 - a3 * x1 * x3  # 23a
             k1b = x3  # 23b
-            k1c = a4 * x1 * abs(x1) - a5 * x3 - a6 * x2  # 23c
+            k1c = a4 * x1 * (abs(x1) if signed else x1) - a5 * x3 - a6 * x2  # 23c
             k1d = a7 * x2 - a8 * x6  # 23d
             k1e = x6  # 23e
             k1f = a9 * x4 - a10 * x6  # 23f
@@ -248,7 +260,7 @@ class IntervalPlant:
             else:
                 k2a = a1u - a2 * s1 - a3 * s1 * s3
             k2b = s3
-            k2c = a4 * s1 * abs(s1) - a5 * s3 - a6 * s2
+            k2c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
             k2d = a7 * s2 - a8 * s6
             k2e = s6
             k2f = a9 * s4 - a10 * s6
@@ -263,7 +275,7 @@ class IntervalPlant:
             else:
                 k3a = a1u - a2 * s1 - a3 * s1 * s3
             k3b = s3
-            k3c = a4 * s1 * abs(s1) - a5 * s3 - a6 * s2
+            k3c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
             k3d = a7 * s2 - a8 * s6
             k3e = s6
             k3f = a9 * s4 - a10 * s6
@@ -277,7 +289,7 @@ class IntervalPlant:
                 k4a = (iref - s1) * inv_tau
             else:
                 k4a = a1u - a2 * s1 - a3 * s1 * s3
-            k4c = a4 * s1 * abs(s1) - a5 * s3 - a6 * s2
+            k4c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
             k4d = a7 * s2 - a8 * s6
             k4f = a9 * s4 - a10 * s6
             # combine (k4b = s3, k4e = s6)
