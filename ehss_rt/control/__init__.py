@@ -32,8 +32,9 @@ valve really has.
 
 Default differentiator bound L = 1 m/s^2 (``L_DEFAULT``), a bound on the load acceleration
 |x_l''| in the closed loop: on the plant (amplifier front end, paper's scenario) the peak is
-0.13 m/s^2 with STA and STA+DO and 0.54 m/s^2 with NTSM (which commands up to 3.2 V);
-tests/test_paper_scenario.py checks L_DEFAULT covers them.  Within that, L is kept low
+0.12 m/s^2 with STA and 0.53 m/s^2 with NTSM (which commands up to 3.2 V), measured with
+scipy's solve_ivp on the plant's ODE; tests/control/test_differentiator_on_plant.py checks
+L_DEFAULT covers them 1.5x over.  Within that, L is kept low
 because the differentiator's noise error grows as sqrt(L * noise) (tests: <= 4 sqrt(L eta)):
 with a 1 um quantised encoder the velocity estimate is good to ~1e-3 m/s.  The physical
 bound A_a p_s / m_l ~ 380 m/s^2 holds only against the stops and would make the estimate

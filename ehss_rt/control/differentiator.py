@@ -4,8 +4,18 @@ Continuous form (Eq. 40), f the measured signal::
 
     z' = u = lambda |f - z|^(1/2) sgn(f - z) + v,      v' = alpha sgn(f - z)
 
-u is the derivative estimate (returned by ``step``); z estimates f.  Gains from a bound L on
-|f''| (Levant 1998): lambda = 1.5 sqrt(L), alpha = 1.1 L; either can be overridden.
+u is the derivative estimate (returned by ``step``); z estimates f.  The paper prints Eq. 40
+without the dot on z (z = u ...); the differential equation z' = u is meant, and is what
+is implemented.
+
+Gains from a bound L on |f''|: lambda = 1.5 sqrt(L), alpha = 1.1 L, either can be
+overridden.  These are the customary values (Levant 2003, found by simulation), not
+Levant's (1998) proved sufficient condition alpha > C, lambda^2 >= 4 C (alpha + C) /
+(alpha - C) for |f''| <= C, which at C = L would need lambda >= 9.2 sqrt(L).  With the
+customary gains the 1998 condition holds for C <= about L / 3.3; tests/control
+(test_differentiator_on_plant.py) measures the plant's |x_l''| in the paper's scenario
+with an independent solver and checks convergence there with L_DEFAULT and with L only 1.5x
+the measured peak.
 
 ``"euler"``: explicit Euler, e_k = f_k - z_k, u_k = lambda |e_k|^(1/2) sgn(e_k) + v_k,
 z_(k+1) = z_k + h u_k, v_(k+1) = v_k + h alpha sgn(e_k).
