@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import scipy.io
 
 from ehss_rt.recorder import read_recording
@@ -46,7 +47,12 @@ def test_report_exports_mat_and_csv(cli, tmp_path: Path):
 
 def test_model_json_from_an_empty_directory(cli):
     report = json.loads(cli("model", "--json", check=True).stdout)
-    assert report
+    rows = {row["name"]: row for row in report["coefficients"]}
+    # The paper's Remark II: a1 in [7.124, 7.159] e-3, a5 = 200, a6 = 2400, a10 = 40
+    assert rows["a1"]["paper"] == pytest.approx([7.124e-3, 7.159e-3])
+    assert rows["a5"]["paper"] == pytest.approx([200.0, 200.0])
+    assert rows["a10"]["ours"] == pytest.approx([40.0, 40.0], rel=1e-3)
+    assert report["all_ok"] is True and len(rows) == 10
 
 
 def test_a_trip_exits_with_its_own_code(cli):

@@ -3,7 +3,16 @@
 Load at rest at 0.05 m, a 0.1 m step at enable (reference 0.15 m), 0.1 sin(4 pi t) V added to
 the valve command, 1 kHz, 30 s. Runs on both plant models: the interval model (Eq. 23 at
 mid-box, what the notes' figures come from) and the full 7-state model (the bench default).
-Invariants only; the figures themselves are in the README.
+Invariants only; the figures themselves are in docs/fidelity.md.
+
+Where each bound comes from:
+
+- the paper's objective (Section 5): "move 10 kg mass through 0.1 m in 17 s", i.e. settle
+  within 17 s (``PAPER_SETTLING_S``); the paper reports about 17 s for STA+DO and NTSM-STA;
+- the paper's Table 2: the disturbance observer lowers ||e||_1 against STA alone;
+- an independent reference (tests/ivp_reference.py: the plant's ODE by solve_ivp, no loop)
+  for the full model's STA, which misses the paper's 17 s (about 20.3 s);
+- physics: the valve's +-10 V input range; the bare coil's integrating current.
 """
 
 from __future__ import annotations
@@ -13,14 +22,17 @@ from typing import Any
 
 import numpy as np
 import pytest
+from ivp_reference import closed_loop, settling_time_s
 
 from ehss_rt.config import load_config
-from ehss_rt.control.differentiator import L_DEFAULT
+from ehss_rt.control import SuperTwisting
 from ehss_rt.control.sta_do import B0_DEFAULT
 from ehss_rt.plant import make_plant
 from ehss_rt.recorder import read_recording
 from ehss_rt.report import control_metrics
 from ehss_rt.runner import run
+
+PAPER_SETTLING_S = 17.0  # Section 5's objective: 0.1 m in 17 s
 
 # The supervisor stays in the loop; for the laws that run away, the characterisation
 # needs the speed limit off and the soft limits at the stroke ends (the plant's stops hold).
@@ -71,24 +83,50 @@ def test_finite_limited_and_no_trip(runs: dict[str, Any], name: str) -> None:
     assert np.max(np.abs(cols["u_applied_v"])) <= 10.0
 
 
-def test_sta_settles(runs: dict[str, Any]) -> None:
-    # The paper: 17 s. Interval model at mid-box: about 12 s (the notes' figure). The full
-    # model's flow gain around the balanced start is lower: about 20.3 s, so 25 s there.
-    bound = 20.0 if runs["model"] == "interval" else 25.0
-    for name in ("sta", "sta_implicit"):
-        m = runs[name][1]
-        assert m["settled"] and m["settling_time_s"] < bound, (name, m)
+@pytest.fixture(scope="module")
+def full_sta_reference() -> dict[str, Any]:
+    """STA (Eq. 38) on the full model, 30 s, by solve_ivp (tests/ivp_reference.py)."""
+    ref = closed_loop({"model": "full"}, SuperTwisting(4.7, 0.01, 1e-3), 30.0, rtol=1e-8)
+    ref["settling_time_s"] = settling_time_s(ref["t_s"], ref["position_m"], ref["reference_m"],
+                                             0.02 * 0.1)
+    ref["e_l1_sum"] = float(np.sum(np.abs(ref["position_m"] - ref["reference_m"])))
+    return ref
+
+
+def test_sta_settles(runs: dict[str, Any], full_sta_reference: dict[str, Any]) -> None:
+    m = runs["sta"][1]
+    assert m["settled"], m
+    if runs["model"] == "interval":  # the paper's objective
+        assert m["settling_time_s"] <= PAPER_SETTLING_S, m
+    else:  # misses 17 s: the loop must match the independent solve_ivp reference
+        ref = full_sta_reference
+        assert ref["settling_time_s"] is not None
+        assert m["settling_time_s"] == pytest.approx(ref["settling_time_s"], abs=0.05)
+        assert m["e_l1_sum"] == pytest.approx(ref["e_l1_sum"], rel=5e-3)
+
+
+def test_implicit_sta_settles(runs: dict[str, Any], full_sta_reference: dict[str, Any]
+                              ) -> None:
+    # Outside a 22 um boundary layer the implicit form's command differs from Euler's by
+    # O(h k1^2) = 0.022 V, 1.5 % of the step's 1.49 V (ehss_rt/control/sta.py): its settling
+    # stays within 5 % of Euler's, the independent reference on the full model.
+    m = runs["sta_implicit"][1]
+    assert m["settled"], m
+    if runs["model"] == "interval":
+        assert m["settling_time_s"] <= PAPER_SETTLING_S, m
+    else:
+        assert m["settling_time_s"] <= 1.05 * full_sta_reference["settling_time_s"], m
 
 
 def test_ntsm_settles(runs: dict[str, Any]) -> None:
-    m = runs["ntsm"][1]
-    assert m["settled"] and m["settling_time_s"] < 15.0, m
+    m = runs["ntsm"][1]  # the paper: NTSM-STA reaches the target in about 17 s
+    assert m["settled"] and m["settling_time_s"] <= PAPER_SETTLING_S, m
 
 
 def test_practical_sta_do_settles_with_less_error_than_sta(runs: dict[str, Any]) -> None:
     m_do, m_sta = runs["sta_do"][1], runs["sta"][1]
-    assert m_do["settled"], m_do
-    assert m_do["e_l1_sum"] < m_sta["e_l1_sum"], (m_do, m_sta)
+    assert m_do["settled"] and m_do["settling_time_s"] <= PAPER_SETTLING_S, m_do
+    assert m_do["e_l1_sum"] < m_sta["e_l1_sum"], (m_do, m_sta)  # the paper's Table 2
 
 
 def test_paper_sta_do_does_not_settle_and_stays_finite(runs: dict[str, Any]) -> None:
@@ -99,13 +137,20 @@ def test_paper_sta_do_does_not_settle_and_stays_finite(runs: dict[str, Any]) -> 
 
 
 def test_pid_settles(runs: dict[str, Any]) -> None:
-    m = runs["pid"][1]
-    assert m["settled"] and m["settling_time_s"] < 15.0, m
+    m = runs["pid"][1]  # the baseline held to the paper's objective
+    assert m["settled"] and m["settling_time_s"] <= PAPER_SETTLING_S, m
 
 
-def test_coil_front_end_sta_does_not_settle(runs: dict[str, Any]) -> None:
-    # The bare coil's L/R is about 44 s: it integrates u, and s = e is not relative degree one.
-    m = runs["sta_coil"][1]
+def test_coil_front_end_sta_overshoots_and_does_not_settle(runs: dict[str, Any]) -> None:
+    """The bare coil's L/R is about 44 s: the current integrates u (Eq. 8), so the spool
+    keeps opening while e < 0 and the load must pass the target before the current can be
+    driven back: s = e is not relative degree one. The law acts as Eq. 38 says (its first
+    command is k1 sqrt(0.1 m) = 1.486 V), the load moves past the step, and it does not
+    settle; a law that did nothing would not overshoot."""
+    _, m, cols = runs["sta_coil"]
+    live = np.isfinite(cols["reference_m"])
+    assert cols["u_cmd_v"][live][0] == pytest.approx(4.7 * 0.1 ** 0.5, rel=1e-3)
+    assert m["overshoot_pct"] > 2.0, m  # beyond the 2 % band
     assert not m["settled"], m
 
 
@@ -114,16 +159,6 @@ def test_paper_sta_do_on_the_default_limits_trips_the_supervisor(tmp_path: Path)
     result = run(cfg, record_path=tmp_path / "r.ehrec")
     assert result.trip is not None and result.trip["kind"] in ("velocity_limit",
                                                                "position_limit")
-
-
-def test_differentiator_bound_covers_load_acceleration(runs: dict[str, Any]) -> None:
-    """L_DEFAULT bounds |x_l''| for the laws that use the differentiator."""
-    for name in ("sta_do", "ntsm"):
-        cols = runs[name][2]
-        live = np.isfinite(cols["reference_m"])
-        x = cols["position_m"][live]
-        acc = np.diff(x, 2) / 1e-6
-        assert np.max(np.abs(acc)) <= L_DEFAULT, name
 
 
 def test_default_b0_matches_open_loop_identification() -> None:

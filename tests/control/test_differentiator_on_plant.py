@@ -1,11 +1,11 @@
 """The Levant differentiator (Eq. 40) at the plant's own |x_l''|, measured independently.
 
 The closed loop of the paper's scenario (0.1 m step from rest at 0.05 m, 0.1 sin(4 pi t) V on
-the valve input, 50 ms start-up ramp, 1 kHz zero-order hold) is simulated here with scipy's
-solve_ivp on the plant's ODE (FullPlant.derivatives, RK45 at rtol 1e-9 over every sample
-interval), with laws that do not use the differentiator: STA (Eq. 38) and NTSM-STA (Eq. 44)
-fed the true velocity.  |x_l''| is the ODE's right-hand side at every solver node, so the
-figures come neither from the plant's RK4 nor from the differentiator.
+the valve input, the start-up gate and ramp, 1 kHz zero-order hold) is simulated by
+tests/ivp_reference.py: scipy's solve_ivp on the plant's ODE, with laws that do not use the
+differentiator: STA (Eq. 38) and NTSM-STA (Eq. 44) fed the true velocity.  |x_l''| is the
+ODE's right-hand side at every solver node, so the figures come neither from the plant's
+RK4 nor from the differentiator.
 
 Gains: lambda = 1.5 sqrt(L), alpha = 1.1 L are the customary values (Levant 2003), not
 Levant's 1998 sufficient condition alpha > C, lambda^2 >= 4 C (alpha + C) / (alpha - C) for
@@ -19,39 +19,18 @@ import math
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_ivp
+from ivp_reference import closed_loop
 
 from ehss_rt.control import NtsmSta, SuperTwisting
 from ehss_rt.control.differentiator import L_DEFAULT, LevantDifferentiator
-from ehss_rt.plant import make_plant
 
 DT_S = 1e-3
-SECONDS = 5.0  # the peak is at the step (t ~ 0.11 s); the 2 Hz disturbance repeats 10x
-RAMP_CYCLES = 50  # safety.startup_ramp_s = 0.05 s
-ATOL = 1e-12 * np.array([1.0, 1e-3, 1e-2, 1e9, 1e9, 1.0, 1.0])  # i, x_s, x_s', p1, p2, x, x'
+SECONDS = 5.0  # the peak is at the step (t ~ 0.1 s); the 2 Hz disturbance repeats 10x
 
 
 def _closed_loop(law: SuperTwisting | NtsmSta) -> tuple[np.ndarray, np.ndarray, float]:
-    """Samples of x_l and x_l' at 1 kHz, and the peak |x_l''| over every solver node."""
-    plant = make_plant({"model": "full"})
-    y = np.array(plant.state())
-    reference_m = y[5] + 0.1
-    xs, vs, peak = [], [], 0.0
-    for k in range(round(SECONDS / DT_S)):
-        xs.append(y[5])
-        vs.append(y[6])
-        u_v = law.step(reference_m, y[5], y[6]) * min(1.0, (k + 1) / RAMP_CYCLES)
-        t0 = k * DT_S
-
-        def rhs(t: float, s: np.ndarray, u_v: float = u_v) -> tuple[float, ...]:
-            return plant.derivatives(tuple(s), u_v + 0.1 * math.sin(4.0 * math.pi * t))
-
-        sol = solve_ivp(rhs, (t0, t0 + DT_S), y, method="RK45", rtol=1e-9, atol=ATOL)
-        assert sol.success
-        for j in range(sol.y.shape[1]):
-            peak = max(peak, abs(rhs(sol.t[j], sol.y[:, j])[6]))
-        y = sol.y[:, -1]
-    return np.array(xs), np.array(vs), peak
+    ref = closed_loop({"model": "full"}, law, SECONDS, peak_acceleration=True)
+    return ref["position_m"], ref["velocity_mps"], ref["peak_acceleration_mps2"]
 
 
 @pytest.fixture(scope="module")
