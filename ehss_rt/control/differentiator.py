@@ -5,8 +5,8 @@ Continuous form (Eq. 40), f the measured signal::
     z' = u = lambda |f - z|^(1/2) sgn(f - z) + v,      v' = alpha sgn(f - z)
 
 u is the derivative estimate (returned by ``step``); z estimates f.  The paper prints Eq. 40
-without the dot on z (z = u ...); the differential equation z' = u is meant, and is what
-is implemented.
+as x_hat_5 = v + w1, dv/dt = w2, the first line without its dot; d(x_hat_5)/dt = v + w1
+(Levant's differentiator, z' = u here) is meant, and is what is implemented.
 
 Gains from a bound L on |f''|: lambda = 1.5 sqrt(L), alpha = 1.1 L, either can be
 overridden.  These are the customary values (Levant 2003, found by simulation), not
