@@ -153,7 +153,8 @@ def model_report(
             "a1..a6, a9, a10 must land within the paper's interval (rel tol "
             f"{LAND_REL_TOL:g}); a7, a8 depend on unrecoverable parameters and must overlap.",
             "a7, a8 use the paper's printed formulas (Eq. 17 sign slip included); the full "
-            "plant integrates Eq. 13/14 per chamber.",
+            "plant integrates Eq. 13/14 per chamber (plant.pressure_dynamics = 'paper': "
+            "Eq. 17 as printed).",
             "The paper's a7 lower end 0 ignores the -n sqrt(p2) term; over p2 in [0, p_s] a7 "
             "goes negative.",
         ],
