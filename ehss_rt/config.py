@@ -90,11 +90,13 @@ REFERENCE = {
 }
 
 SAFETY = {
-    "u_max_v": _pos("command clamp", 10.0, "V", max=10.0),
+    "u_max_v": _pos("command clamp; the run uses the smaller of this and valve.limit_v, for "
+                    "the supervisor and the law's anti-windup", 10.0, "V", max=10.0),
     "position_min_m": Key(float, 0.005, "soft limit, low", "m", min=0.0, max=0.3),
     "position_max_m": Key(float, 0.295, "soft limit, high", "m", min=0.0, max=0.3),
     "velocity_max_mps": Key(float, 0.5, "load speed limit (0 = off)", "m/s", min=0.0),
-    "slew_v_per_s": Key(float, 0.0, "command slew limit (0 = off)", "V/s", min=0.0),
+    "slew_v_per_s": Key(float, 0.0, "command slew limit (0 = off); the run uses the tighter "
+                        "of this and valve.slew_v_per_s", "V/s", min=0.0),
     "stale_cycles": Key(int, 5, "cycles without a new sample that trip", min=1),
     "frozen_cycles": Key(int, 0, "cycles of an unchanged value that trip (0 = off)", min=0),
     "startup_healthy_cycles": Key(int, 10, "healthy samples needed before enable", min=1),
