@@ -4,7 +4,6 @@ passes on every HIL path, judged row by row here rather than by the matrix's own
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -61,15 +60,21 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
         case = (r["path"], r["fault"], "retried" if any(
             (r["path"], r["fault"]) == x[:2] for x in retried) else "first run")
         assert "error" not in r, (case, r.get("error"))
+        assert r["pass"], (case, r)  # the matrix's own verdict; then each part of it here
         assert r["trip"] in r["expected_trip"].split("|"), (case, r)
-        assert r["exit_code"] == EXIT_CODES[r["trip"]], (case, r)
+        # The README: exit 8 when the valve was not confirmed safe (its module refused the
+        # centring or the disable, or the link is gone), outranking the trip's own 3..7.
+        not_confirmed = r["fault"] in ("safe_refused", "disconnect")
+        assert r["valve_safe_confirmed"] is not not_confirmed, (case, r)
+        assert r["exit_code"] == (8 if not_confirmed else EXIT_CODES[r["trip"]]), (case, r)
         assert r["recording_intact"], case  # nothing recorded is lost
-        assert r["valve_safe_within_one_cycle"], (case, r)
-        assert r["valve_volts_after_trip"] == 0.0, (case, r)
+        assert r["valve_safe_within_one_cycle"], (case, r)  # safe() asked at once, even so
         assert 0 <= r["detected_after_cycles"] <= r["detection_limit_cycles"], (case, r)
+        if r["fault"] == "safe_refused":  # it cannot be centred: the run must say so
+            assert r["valve_safe_reported"], (case, r)
+            continue
+        assert r["valve_volts_after_trip"] == 0.0, (case, r)
         # The plant server's own log (the peer, not the driver): what the valve was left at.
         final = r.get("server_final_volts")
         assert final is None or final == 0.0, (case, final)
-        assert r["pass"], case  # and the matrix agrees
     assert proc.returncode == 0 or retried
-    assert not any(math.isnan(r["valve_volts_after_trip"]) for r in rows)
