@@ -35,19 +35,27 @@ def test_a_dry_run_never_sends_a_non_zero_reference(cli, tmp_path: Path, config:
     assert all(r.volts == 0.0 and not r.enabled for r in rows), rows[:10]
 
 
+def _tripped_before_the_fault(row: dict) -> bool:
+    after = row.get("detected_after_cycles")
+    return after is not None and after < 0 and row["trip"] in ("sensor_stale", "sensor_frozen",
+                                                               "overrun")
+
+
 def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
     proc = cli("faults", "--paths", ",".join(HIL_PATHS), "--json", timeout=600)
     rows = json.loads(proc.stdout)
     retried = []
     for n, r in enumerate(rows):
         # A staleness or overrun trip *before* the fault was injected is the shared machine
-        # stalling (50-150 ms; the plant server runs at normal priority, and on a loaded VM
-        # its samples stop for longer than the 50-cycle frozen check), not the fault under
-        # test: run that case once more; the rerun must pass.
-        before = r.get("detected_after_cycles") is not None and r["detected_after_cycles"] < 0
-        if before and r["trip"] in ("sensor_stale", "sensor_frozen", "overrun"):
-            retried.append((r["path"], r["fault"], r["trip"], r["detected_after_cycles"]))
-            rows[n] = run_case(r["path"], r["fault"], tmp_path)  # judged below like the rest
+        # stalling (on a loaded VM the CAN path's samples can stop for longer than the
+        # 50-cycle frozen check: docs/benchmarks.md), not the fault under test: run that case
+        # again, at most twice; the last run is judged below like the rest.
+        for _ in range(2):
+            if not _tripped_before_the_fault(rows[n]):
+                break
+            retried.append((r["path"], r["fault"], rows[n]["trip"],
+                            rows[n]["detected_after_cycles"]))
+            rows[n] = run_case(r["path"], r["fault"], tmp_path)
     # Every path ran: all the fault kinds, less the one a path cannot carry (a 4-20 mA
     # current out of range needs an analogue input: the serial ADC has one, Modbus TCP's
     # register and CANopen's position object do not).
