@@ -134,8 +134,8 @@ def gap_to_bench(recording: Path, rate_hz: float, cwd: Path) -> tuple[float, flo
 
 
 # Trips that say the machine stalled (every process on it), not that the I/O path failed: a
-# shared 2-core VM stops everything for 50-150 ms now and then. One retry for those only: no
-# fresh sample, overruns, or a request to the local server that timed out (100 ms on
+# shared 2-core VM stops everything for 50-150 ms now and then. Runs are retried for those
+# only: no fresh sample, overruns, or a request to the local server that timed out (100 ms on
 # loopback or a pty is a stalled machine, not a slow device).
 ENVIRONMENT_TRIPS = ("sensor_stale", "overrun")
 
@@ -147,41 +147,41 @@ def is_environment_trip(trip: dict[str, Any] | None) -> bool:
         trip["kind"] in ("sensor_fault", "valve_fault") and "timeout" in trip["detail"])
 
 
-def closed_loop_run(config: str, received: Path, cwd: Path,
-                    record: Path | None = None) -> dict[str, Any]:
-    """``ehss-rt run CONFIG --duration 10 --json`` with the server logging what it received
-    (and the loop recording to ``record``); run once more if the first run's trip was a
-    machine stall (reported in the result)."""
-    args = ("run", str(CONFIG / config), "--duration", "10", "--json", "--no-plot", "--set",
-            f'hil.args=["--received", "{received}"]',
-            "--set", "loop.overrun_max_consecutive=1000000",
-            "--set", "loop.overrun_max_total=1000000",
-            *(("--record", str(record)) if record is not None else ()))
-    summary = run_cli_json(*args, cwd=cwd)
-    trip = summary["trip"]
-    if is_environment_trip(trip):
-        received.unlink(missing_ok=True)
-        first = trip
-        summary = run_cli_json(*args, cwd=cwd)
-        summary["_retried_after"] = first
-    return summary
+def closed_loop_run(config: str, received: Path, cwd: Path, record: Path) -> dict[str, Any]:
+    """``ehss-rt run CONFIG --duration 10 --json``, the server logging what it received and
+    the loop recording to ``record``."""
+    received.unlink(missing_ok=True)
+    return run_cli_json("run", str(CONFIG / config), "--duration", "10", "--json", "--no-plot",
+                        "--set", f'hil.args=["--received", "{received}"]',
+                        "--set", "loop.overrun_max_consecutive=1000000",
+                        "--set", "loop.overrun_max_total=1000000", "--record", str(record),
+                        cwd=cwd)
 
 
 def follows_the_bench(config: str, cwd: Path) -> tuple[dict[str, Any], Path]:
     """The closed loop through ``ehss-rt run CONFIG`` must track the in-process bench to
-    within TRAJECTORY_BAND_M at every matching instant of its 10 s. A run that strayed while
-    the machine stalled (skipped periods) is run once more, and says so."""
+    within TRAJECTORY_BAND_M at every matching instant of its 10 s. A run that tripped on a
+    stalled machine, or strayed while it stalled (skipped periods), is run again, at most
+    three runs in all; the last one is judged."""
     rate_hz = load_config(CONFIG / config)["loop"]["rate_hz"]
-    for attempt in (1, 2):
+    history = []
+    for attempt in (1, 2, 3):
         rx, rec = cwd / f"rx{attempt}.csv", cwd / f"run{attempt}.ehrec"
-        summary = closed_loop_run(config, rx, cwd, record=rec)
-        assert summary["trip"] is None, summary["trip"]
-        assert summary["_returncode"] == 0
-        gap, at_s, covered_s = gap_to_bench(rec, rate_hz, cwd)
-        # The run covered the 10 s less start-up (the sensor gate, 10 cycles) and the tail.
-        assert covered_s > 9.0, covered_s
-        if gap <= TRAJECTORY_BAND_M or summary["skipped"] == 0 or attempt == 2:
-            break
-    assert gap <= TRAJECTORY_BAND_M, (f"{gap * 1e3:.2f} mm from the bench at t = {at_s:.2f} s "
-                                      f"(skipped {summary['skipped']}, attempt {attempt})")
+        summary = closed_loop_run(config, rx, cwd, rec)
+        trip = summary["trip"]
+        if trip is None:
+            gap, at_s, covered_s = gap_to_bench(rec, rate_hz, cwd)
+            history.append((attempt, None, summary["skipped"], round(gap * 1e3, 3)))
+            if gap <= TRAJECTORY_BAND_M or summary["skipped"] == 0:
+                break
+        else:
+            history.append((attempt, trip["kind"], summary["skipped"], None))
+            if not is_environment_trip(trip):
+                break
+    assert trip is None, (trip, history)
+    assert summary["_returncode"] == 0
+    # The run covered the 10 s less start-up (the sensor gate, 10 cycles) and the tail.
+    assert covered_s > 9.0, covered_s
+    assert gap <= TRAJECTORY_BAND_M, (f"{gap * 1e3:.2f} mm from the bench at t = {at_s:.2f} s",
+                                      history)
     return summary, rx
