@@ -86,8 +86,10 @@ _BENCH: dict[float, tuple[Any, Any]] = {}
 # The bound on how far a HIL run may stray from the in-process bench, at the same instant
 # after enable: the paper's own tolerance for "the load is where it was sent", the 2 % band of
 # its 0.1 m step (the settling criterion of its Section 6). The I/O path adds quantisation
-# (<= 5 um on every HIL path), a sample up to one period old and timing jitter; none of those
-# may move the load by what the paper would call a different position.
+# (11 um at most: Modbus TCP, 27648 counts over the 0.3 m stroke), a sample up to one
+# period old and timing jitter; none of those may move the load by what the paper would call
+# a different position. Measured: 0.3 mm (Modbus TCP) to 1.3 mm (serial, 180 periods skipped
+# at load average 9); STA alone against STA+DO differ by 9.5 mm, so the band tells them apart.
 TRAJECTORY_BAND_M = 0.02 * 0.1
 
 
