@@ -5,10 +5,28 @@ counts over a UART (frame formats: :mod:`drivers.serial_codec`). Two calibration
 into metres, each two-point linear: the ADC's (counts at two known inputs) and the
 transmitter's (signal at two known positions), so either can be redone on its own.
 
-``read()`` never blocks beyond ``poll_wait_us`` and never raises. Streaming: the newest
-complete frame wins (a backlog is skipped). Polling: the request goes out in one cycle; the
-reply is awaited at most ``poll_wait_us`` (0 = pipelined: the reply is collected next cycle,
-one period old). Status:
+``read()`` never raises and never blocks longer than ``poll_wait_us`` plus the time to drain
+the port (bounded: :data:`serial_link.SerialLink.MAX_DRAIN_CHUNKS`). What it guarantees:
+
+* Streaming, newest wins however long the backlog: the port is drained to empty each cycle
+  and only the newest valid frame counts. Its stamp is the oldest time consistent with the
+  device's sequence counter and with the previous drain (drivers/device_clock.py): a value
+  whose age cannot be known is dated as old as it may be, never as fresh.
+* Sequence numbers, window rule: the forward distance ``d = (seq - last) mod 256`` of a frame
+  decides. ``d == 0``: a duplicate (counted; ``seq_freeze_frames`` of them in a row is a frozen
+  converter). ``1 <= d < 128``: new, ``d - 1`` frames lost. ``d >= 128``: older than the last
+  one (reordered or replayed): rejected and counted, never taken as a 250-frame gap. After
+  more than 128 device periods without a frame the window means nothing and the next frame
+  is taken as new (its stamp is then bounded by the drain, as above).
+* Polling: one poll outstanding at a time, with a deadline (``reply_timeout_ms``). Binary
+  polls carry a sequence number and the reply must echo it; ASCII polls have none, so after a
+  timed-out poll or a late reply the next poll waits until the line has been quiet for one
+  ``reply_timeout_ms`` (no late reply can then be taken for a newer poll's). A reply after its
+  deadline, to another poll, or to none is discarded and counted (``late_replies``). The value
+  is stamped when its poll was sent: its age counts from the question, not the answer. A
+  timed-out poll refreshes nothing, so the value ages into STALE and FAULT.
+
+Status (the age rule is :mod:`drivers.sample_age`, shared with the CAN sensor):
 
 * FAULT: port gone; NE43 current out of range; sequence counter frozen; a run of bad frames;
   no valid frame for ``fault_after_ms``.
@@ -22,8 +40,9 @@ from typing import Any, ClassVar
 
 from ehss_rt.drivers import serial_codec as codec
 from ehss_rt.drivers import serial_link
-from ehss_rt.drivers.base import FAULT, OK, STALE, Driver, PositionSample
+from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 from ehss_rt.drivers.device_clock import DeviceClock
+from ehss_rt.drivers.sample_age import AgeLimits
 
 from ehss_rt.schema import Key
 
@@ -97,8 +116,9 @@ class SerialAdcSensor(Driver):
         "poll_wait_us": Key(float, 0.0, "how long read() may wait for a poll reply "
                             "(0 = pipelined, reply used next cycle)", "us", min=0.0,
                             max=5000.0),
-        "reply_timeout_ms": Key(float, 5.0, "a poll unanswered this long is re-sent", "ms",
-                                min=0.1, max=1000.0),
+        "reply_timeout_ms": Key(float, 5.0, "a poll unanswered this long has timed out (a "
+                                "reply after it is discarded); then the next poll goes out",
+                                "ms", min=0.1, max=1000.0),
         "stale_after_ms": Key(float, 3.0, "newest frame older than this: STALE", "ms",
                               min=0.1, max=10000.0),
         "fault_after_ms": Key(float, 20.0, "no valid frame for this long: FAULT", "ms",
@@ -123,15 +143,23 @@ class SerialAdcSensor(Driver):
                                                   options["ascii_checksum"])
         self.poll = options["mode"] == "poll"
         self.stream = not self.poll
-        self.clock = DeviceClock(int(1e9 / options["stream_rate_hz"]),
-                                 int(options["fault_after_ms"] * 1e6))
+        self.binary = options["framing"] == "binary"
+        self.period_ns = int(1e9 / options["stream_rate_hz"])
+        self.clock = DeviceClock(self.period_ns, int(options["fault_after_ms"] * 1e6))
+        # A board sends a conversion within one of its periods, an adapter with the low-latency
+        # flag passes it on within a millisecond or so: bounded at 5 ms for slow streams.
+        self.send_slack_ns = min(self.period_ns, 5_000_000)
+        # beyond this long without a frame the 8-bit sequence window cannot order frames
+        self.window_ns = 128 * self.period_ns
         self.poll_wait_ns = int(options["poll_wait_us"] * 1000)
         self.reply_timeout_ns = int(options["reply_timeout_ms"] * 1e6)
-        self.stale_ns = int(options["stale_after_ms"] * 1e6)
-        self.fault_ns = int(options["fault_after_ms"] * 1e6)
+        self.ages = AgeLimits(options["stale_after_ms"], options["fault_after_ms"],
+                              "valid frame")
+        self.stale_ns = self.ages.stale_ns
+        self.fault_ns = self.ages.fault_ns
         self.freeze_frames = options["seq_freeze_frames"]
         self.bad_fault = options["bad_frames_fault"]
-        if options["framing"] == "binary":
+        if self.binary:
             frame_bytes = codec.frame_len(codec.SAMPLE, len(self.settings["sync"]))
         else:
             frame_bytes = len(codec.encode_ascii(255, -2_000_000, options["ascii_checksum"]))
@@ -141,20 +169,22 @@ class SerialAdcSensor(Driver):
         self.wire_ns = int(serial_link.wire_time_s(frame_bytes, options["baudrate"]) * 1e9)
         sync = self.settings["sync"]
         self._requests = [codec.encode_request(i, sync) for i in range(256)] \
-            if options["framing"] == "binary" else [codec.ASCII_REQUEST] * 256
+            if self.binary else [codec.ASCII_REQUEST] * 256
         self.sample = PositionSample()
         self.link: serial_link.SerialLink | None = None
         # fixed reasons: built once so a stale run allocates nothing per cycle
-        self._r_no_sample = "no valid frame yet"
-        self._r_stale = f"newest frame older than {options['stale_after_ms']} ms"
-        self._r_timeout = f"no valid frame for {options['fault_after_ms']} ms"
         self._r_not_open = "port not open"
         self._r_restart = "polling restarted, waiting for a reply"
+        self._r_poll_stale = (f"poll reply timed out ({options['reply_timeout_ms']} ms); "
+                              f"newest value older than {options['stale_after_ms']} ms")
+        self._r_poll_fault = (f"poll replies timed out: no valid reply for "
+                              f"{options['fault_after_ms']} ms")
         self._reset()
 
     def _reset(self) -> None:
         self.have_seq = False
         self.last_seq = -1
+        self.last_seen_ns = 0
         self.repeats = 0
         self.bad_run = 0
         self.last_bad = ""
@@ -162,16 +192,20 @@ class SerialAdcSensor(Driver):
         self.outstanding = False
         self.req_seq = 0
         self.req_sent_ns = 0
+        self.quiet_until_ns = 0  # ASCII polling: no poll before the line is quiet again
+        self.timeout_run = 0
         self.last_read_ns = 0
         self.poll_restart_ns = 0
         self.opened_ns = 0
-        self.frames = 0  # valid frames with a new sequence number
+        self.frames = 0  # valid frames accepted as new values
         self.seq_gaps = 0  # frames lost, from sequence numbers
-        self.repeated = 0  # frames with an unchanged sequence number
+        self.repeated = 0  # frames with an unchanged sequence number (duplicates)
+        self.out_of_order = 0  # frames older than the newest (window rule), rejected
+        self.late_replies = 0  # poll replies after their deadline, or to no outstanding poll
         self.crc_errors = 0
         self.bad_lines = 0
         self.garbage_bytes = 0
-        self.timeouts = 0  # poll requests that got no reply in reply_timeout_ms
+        self.timeouts = 0  # polls that got no reply in reply_timeout_ms
         self.polls = 0
         self.sample = PositionSample()
         self.clock.reset()
@@ -198,43 +232,84 @@ class SerialAdcSensor(Driver):
             link.wait_readable(5.0)
 
     def close(self) -> None:
-        link = self.link
-        if link is None:
-            return
-        self.link = None
-        link.on_sample = None
-        link.on_bad = None
-        serial_link.release(link)
+        try:
+            link = self.link
+            if link is None:
+                return
+            self.link = None
+            link.on_sample = None
+            link.on_bad = None
+            serial_link.release(link)
+        except Exception:  # noqa: S110 - closing must not raise; the port is gone either way
+            pass
 
     # -- frame handlers (called from link.service(), inside read()) ----------------------------
 
     def _on_sample(self, seq: int, value: float, stamp_ns: int) -> None:
-        self.outstanding = False
         self.bad_run = 0
-        if self.have_seq and seq == self.last_seq:
-            self.repeated += 1
-            self.repeats += 1
+        if self.poll:
+            self._on_reply(seq, value, stamp_ns)
             return
-        gap = (seq - self.last_seq - 1) & 0xFF if self.have_seq else -1
-        if gap > 0:
+        gap = -1
+        if self.have_seq and stamp_ns - self.last_seen_ns <= self.window_ns:
+            d = (seq - self.last_seq) & 0xFF
+            if d == 0:
+                self.repeated += 1
+                self.repeats += 1
+                return
+            if d >= 128:  # behind the newest: reordered or replayed, not a long gap
+                self.out_of_order += 1
+                return
+            gap = d - 1
             self.seq_gaps += gap
         self.have_seq = True
         self.last_seq = seq
+        self.last_seen_ns = stamp_ns
         self.repeats = 0
+        if self._accept(value):
+            # on the board's clock (drivers/device_clock.py): the counter says how many
+            # conversions lie between this value and the previous one; the previous drain
+            # says how early it can have been completed (send_slack_ns for a board or an
+            # adapter that passes a conversion on a little late)
+            link = self.link
+            after = link.rx_after_ns if link is not None else 0
+            earliest = after - self.wire_ns - self.send_slack_ns if after else 0
+            self.sample.stamp_ns = self.clock.stamp(stamp_ns - self.wire_ns, gap + 1, 256,
+                                                    earliest)
+
+    def _on_reply(self, seq: int, value: float, stamp_ns: int) -> None:
+        if not self.outstanding or stamp_ns - self.req_sent_ns > self.reply_timeout_ns \
+                or (self.binary and seq != self.req_seq):
+            # late (its poll timed out), a duplicate, or not ours: discard, and on ASCII keep
+            # the next poll back until the line is quiet
+            self.late_replies += 1
+            self.quiet_until_ns = stamp_ns + self.reply_timeout_ns
+            return
+        self.outstanding = False
+        self.timeout_run = 0
+        if self.have_seq and seq == self.last_seq and not self.binary:
+            # ASCII: the device's own conversion counter did not move
+            self.repeated += 1
+            self.repeats += 1
+            return
+        self.have_seq = True
+        self.last_seq = seq
+        self.repeats = 0
+        if self._accept(value):
+            self.sample.stamp_ns = self.req_sent_ns  # converted after the poll reached it
+
+    def _accept(self, value: float) -> bool:
+        """A new value: NE43 check, then the position. False if the signal is a fault."""
         self.frames += 1
         cal = self.cal
         signal = value * cal.sig_gain + cal.sig_offset
         if cal.ne43 and (signal <= cal.ne43_low or signal >= cal.ne43_high):
             kind = "broken wire" if signal <= cal.ne43_low else "short circuit"
             self.signal_fault = f"NE43: {signal:.2f} mA out of range ({kind})"
-            return
+            return False
         self.signal_fault = None
-        sample = self.sample
-        sample.position_m = signal * cal.pos_gain + cal.pos_offset
-        # streaming: on the board's clock (drivers/device_clock.py), the sequence counter
-        # says how many conversions lie between this value and the previous one
-        seen = stamp_ns - self.wire_ns
-        sample.stamp_ns = self.clock.stamp(seen, gap + 1, 256) if self.stream else seen
+        self.sample.position_m = signal * cal.pos_gain + cal.pos_offset
+        return True
 
     def _on_bad(self, kind: int, nbytes: int) -> None:
         self.bad_run += 1
@@ -250,6 +325,28 @@ class SerialAdcSensor(Driver):
 
     # -- the cycle -------------------------------------------------------------------------------
 
+    def _poll_cycle(self, link: serial_link.SerialLink) -> None:
+        now = time.monotonic_ns()
+        if self.outstanding and now - self.req_sent_ns > self.reply_timeout_ns:
+            self.timeouts += 1
+            self.timeout_run += 1
+            self.outstanding = False
+            self.quiet_until_ns = now + self.reply_timeout_ns
+        if not self.outstanding and (self.binary or now >= self.quiet_until_ns):
+            self.req_seq = (self.req_seq + 1) & 0xFF
+            if link.write(self._requests[self.req_seq]):
+                self.outstanding = True
+                self.req_sent_ns = now
+                self.polls += 1
+        if self.poll_wait_ns:
+            deadline = now + self.poll_wait_ns
+            while self.outstanding and link.error is None:
+                left = deadline - time.monotonic_ns()
+                if left <= 0:
+                    break
+                if link.wait_readable(left * 1e-6):
+                    link.service()
+
     def read(self) -> PositionSample:
         sample = self.sample
         try:
@@ -263,31 +360,13 @@ class SerialAdcSensor(Driver):
                 if now - self.last_read_ns > self.stale_ns:
                     # read() was not called for a while (start-up): nobody polled, so the
                     # newest reply is old through no fault of the device
-                    self.poll_restart_ns = now - self.wire_ns
+                    self.poll_restart_ns = now
                 self.last_read_ns = now
             link.service()
             if self.poll and link.error is None:
-                now = time.monotonic_ns()
-                if self.outstanding and now - self.req_sent_ns > self.reply_timeout_ns:
-                    self.timeouts += 1
-                    self.outstanding = False
-                if not self.outstanding:
-                    self.req_seq = (self.req_seq + 1) & 0xFF
-                    if link.write(self._requests[self.req_seq]):
-                        self.outstanding = True
-                        self.req_sent_ns = now
-                        self.polls += 1
-                if self.poll_wait_ns:
-                    deadline = now + self.poll_wait_ns
-                    while self.outstanding and link.error is None:
-                        left = deadline - time.monotonic_ns()
-                        if left <= 0:
-                            break
-                        if link.wait_readable(left * 1e-6):
-                            link.service()
+                self._poll_cycle(link)
             now = time.monotonic_ns()
             stamp = sample.stamp_ns
-            sample.age_ns = now - stamp if stamp else 0
             if link.error is not None:
                 sample.status = FAULT
                 sample.reason = link.error
@@ -302,25 +381,17 @@ class SerialAdcSensor(Driver):
                 sample.status = FAULT
                 sample.reason = f"{self.bad_run} bad frames in a row (last: {self.last_bad})"
             elif 0 < stamp < self.poll_restart_ns and now - self.poll_restart_ns <= self.fault_ns:
+                sample.age_ns = now - stamp
                 sample.status = STALE
                 sample.reason = self._r_restart
-            elif not stamp:
-                if now - self.opened_ns > self.fault_ns:
-                    sample.status = FAULT
-                    sample.reason = self._r_timeout
-                else:
-                    sample.status = STALE
-                    sample.reason = self._r_no_sample
-            elif sample.age_ns > self.fault_ns:
-                sample.status = FAULT
-                sample.reason = self._r_timeout
-            elif sample.age_ns > self.stale_ns:
-                sample.status = STALE
-                sample.reason = self._r_stale
+            elif self.timeout_run:
+                self.ages.classify(sample, now, self.opened_ns, self._r_poll_fault,
+                                   self._r_poll_stale)
             else:
-                sample.status = OK
-                sample.reason = ""
+                self.ages.classify(sample, now, self.opened_ns)
+            if stamp:
+                sample.age_ns = now - stamp
         except Exception as exc:  # the cycle must go on; the supervisor trips on FAULT
             sample.status = FAULT
-            sample.reason = f"serial ADC driver error: {exc!r}"
+            sample.reason = f"serial ADC driver error: {type(exc).__name__}: {exc}"
         return sample

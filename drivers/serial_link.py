@@ -47,6 +47,9 @@ class SerialLink:
     # cycle): only the newest bytes matter ("newest frame wins"), so older ones are dropped
     # unparsed instead of costing a millisecond of parsing in one cycle.
     BACKLOG_KEEP = 256
+    # At most this many full reads per call (256 KiB): more means the input comes faster
+    # than it can be read, and the call must still end (a total deadline on every read()).
+    MAX_DRAIN_CHUNKS = 64
 
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
@@ -61,6 +64,9 @@ class SerialLink:
         self.error: str | None = None  # the port failed (disconnect): latched until reopened
         self._rxbuf = bytearray(4096)
         self._rxview = memoryview(self._rxbuf)
+        self._tail = bytearray(self.BACKLOG_KEEP)
+        self._drained_ns = 0  # when service() last started and then found the port empty
+        self.rx_after_ns = 0  # the previous such time, as seen by the frames of this call
         self._poll = select.poll()
         self.on_sample: SampleHandler | None = None
         self.on_status: StatusHandler | None = None
@@ -69,6 +75,7 @@ class SerialLink:
         self.rx_bytes = 0
         self.tx_bytes = 0
         self.backlog_dropped = 0
+        self.drain_capped = 0
         self.short_writes = 0
 
     def open(self) -> None:
@@ -84,6 +91,10 @@ class SerialLink:
         self._poll.register(self.fd, select.POLLIN | select.POLLHUP | select.POLLERR)
         self.error = None
         self.scanner.clear()
+        # Whatever waits in the port was sent before this process looked: of unknown age.
+        # Discard it, so every frame seen from now on was completed after this moment.
+        self.ser.reset_input_buffer()
+        self._drained_ns = self.rx_after_ns = time.monotonic_ns()
         if s["low_latency"]:
             try:
                 self.ser.set_low_latency_mode(True)
@@ -144,17 +155,48 @@ class SerialLink:
             return False
 
     def service(self) -> int:
-        """Drain what has arrived (never blocks) and dispatch it; the number of frames seen."""
+        """Drain everything that has arrived (never blocks) and dispatch the newest of it.
+
+        Reads until the port is empty, not one buffer's worth: after a stall the bytes at the
+        front of the queue are the oldest, and a value parsed from them would be taken for the
+        newest. Only the last ``BACKLOG_KEEP`` bytes are parsed ("newest frame wins"). The
+        number of frames seen is returned; ``rx_after_ns`` is then when the previous call
+        found the port empty, the earliest time any frame seen now can have been completed.
+        """
         if self.fd < 0 or self.error is not None:
             return 0
-        try:
-            n = os.readv(self.fd, (self._rxview,))
-        except BlockingIOError:
-            return 0
-        except OSError as exc:
-            self._fail(f"port read failed: {exc.strerror or exc}")
-            return 0
-        if n == 0:
+        start = time.monotonic_ns()
+        fd = self.fd
+        view = self._rxview
+        size = len(self._rxbuf)
+        keep = self.BACKLOG_KEEP
+        tail = self._tail
+        total = 0
+        chunks = 0
+        n = 0
+        while True:
+            try:
+                n = os.readv(fd, (view,))
+            except BlockingIOError:
+                n = 0
+            except OSError as exc:
+                self._fail(f"port read failed: {exc.strerror or exc}")
+                return 0
+            total += n
+            if n < size:
+                break
+            # a full buffer: more may be waiting. Keep only this chunk's tail (a frame may
+            # straddle the next read) and read on.
+            chunks += 1
+            if chunks >= self.MAX_DRAIN_CHUNKS:
+                # the input arrives faster than it can be read: nothing seen in this call can
+                # be called the newest. Drop it; the sample ages into STALE / FAULT.
+                self.drain_capped += 1
+                self.backlog_dropped += total
+                self.scanner.clear()
+                return 0
+            tail[:] = view[size - keep:size]
+        if total == 0:
             # pyserial sets VMIN = VTIME = 0, so an empty read returns 0, not EAGAIN; only a
             # hangup (USB unplugged, pty master closed) also shows as POLLHUP
             try:
@@ -163,18 +205,26 @@ class SerialLink:
                 events = []
             if events and events[0][1] & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
                 self._fail("port disconnected (hangup)")
+            self.rx_after_ns = self._drained_ns
+            self._drained_ns = start
             return 0
-        self.rx_bytes += n
+        self.rx_bytes += total
         scanner = self.scanner
-        if n > self.BACKLOG_KEEP:
-            self.backlog_dropped += n - self.BACKLOG_KEEP
+        first = False
+        if total > keep:
+            self.backlog_dropped += total - keep
             scanner.clear()
-            scanner.feed(self._rxview[n - self.BACKLOG_KEEP:n])
+            if n >= keep:
+                scanner.feed(view[n - keep:n])
+            else:
+                scanner.feed(tail[n:])  # the older part of the newest `keep` bytes ...
+                scanner.feed(view[:n])  # ... and the last read
             # the cut lands mid-frame: the first bytes are not the sender's garbage
             first = True
         else:
-            scanner.feed(self._rxview[:n])
-            first = False
+            scanner.feed(view[:n])
+        self.rx_after_ns = self._drained_ns
+        self._drained_ns = start
         stamp = time.monotonic_ns()
         frames = 0
         while True:

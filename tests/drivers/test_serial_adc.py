@@ -201,9 +201,12 @@ def port() -> Iterator[tuple[int, str]]:
 
 
 def options(path: str, **over: Any) -> dict[str, Any]:
-    # these tests write frames by hand, far apart: a slow nominal stream rate keeps the
-    # device-clock stamps (test_stamps_follow_the_device_clock) out of their way
-    base = {"port": path, "open_timeout_s": 0.0, "stream_rate_hz": 1.0}
+    # These tests write frames by hand, far apart, and read them milliseconds later: their
+    # values are honestly that old (the driver dates a frame from the drain before it, not
+    # from when it saw it), so the age limits are wide unless a test is about age. A slow
+    # nominal stream rate keeps the device-clock stamps out of their way.
+    base = {"port": path, "open_timeout_s": 0.0, "stream_rate_hz": 1.0,
+            "stale_after_ms": 200.0, "fault_after_ms": 1000.0}
     return _validate(SerialAdcSensor.OPTIONS, {**base, **over}, "sensor")
 
 
@@ -298,7 +301,9 @@ def test_read_does_not_wait_for_frames(port: tuple[int, str]) -> None:
 
 def test_poll_pipelined_never_waits(port: tuple[int, str]) -> None:
     master, path = port
-    with SerialAdcSensor(options(path, mode="poll", poll_wait_us=0.0), {}) as sensor:
+    # the peer below answers ~5 ms after the poll: within this reply timeout
+    with SerialAdcSensor(options(path, mode="poll", poll_wait_us=0.0, reply_timeout_ms=100.0),
+                         {}) as sensor:
         sample = sensor.read()  # sends request 1; no reply yet and it does not wait
         assert sample.status == STALE
         time.sleep(0.005)
@@ -413,15 +418,17 @@ def test_bad_crc_and_garbage_fault(port: tuple[int, str]) -> None:
 
 def test_stale_then_fault_by_age(port: tuple[int, str]) -> None:
     master, path = port
-    with SerialAdcSensor(options(path, stale_after_ms=5.0, fault_after_ms=30.0),
-                         {}) as sensor:
+    with SerialAdcSensor(options(path, stream_rate_hz=1000.0, stale_after_ms=20.0,
+                                 fault_after_ms=80.0), {}) as sensor:
+        sensor.read()  # the port drained: a frame seen next was sent after this
         os.write(master, codec.encode_sample(1, 1_200_000))
-        time.sleep(0.002)
-        assert sensor.read().status == OK
-        time.sleep(0.01)
+        time.sleep(0.001)
+        sample = sensor.read()
+        assert sample.status == OK, sample.reason
+        time.sleep(0.03)
         sample = sensor.read()
         assert sample.status == STALE and "older than" in sample.reason
-        time.sleep(0.03)
+        time.sleep(0.06)
         sample = sensor.read()
         assert sample.status == FAULT and "no valid frame" in sample.reason
 
@@ -481,7 +488,8 @@ def test_poll_after_a_pause_is_stale_not_fault(port: tuple[int, str]) -> None:
     """Nobody polled during a pause (start-up between open and the loop): the old reply is
     STALE until the next one, not a device fault."""
     master, path = port
-    with SerialAdcSensor(options(path, mode="poll", fault_after_ms=20.0), {}) as sensor:
+    with SerialAdcSensor(options(path, mode="poll", stale_after_ms=10.0, fault_after_ms=20.0,
+                                 reply_timeout_ms=15.0), {}) as sensor:
         sensor.read()
         time.sleep(0.003)
         _, seq, _ = codec.decode_frame(drain(master))
@@ -500,23 +508,37 @@ def test_poll_after_a_pause_is_stale_not_fault(port: tuple[int, str]) -> None:
 
 def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
     """Frames delivered late and in a burst keep their device-clock spacing: an old value
-    and a fresh one are one device period apart per sequence step, not microseconds."""
+    and a fresh one are one device period apart per sequence step, not microseconds; and none
+    is dated later than it was seen or earlier than the drain before it allows."""
     master, path = port
     with SerialAdcSensor(options(path, stream_rate_hz=1000.0, fault_after_ms=500.0,
                                  stale_after_ms=400.0), {}) as sensor:
+        sensor.read()
+        drained = time.monotonic_ns()
         os.write(master, codec.encode_sample(1, 1_200_000))
         time.sleep(0.002)
         first = sensor.read().stamp_ns
+        assert drained - 2_000_000 <= first <= time.monotonic_ns()
         time.sleep(0.03)  # frames 2..31 "converted" meanwhile, delivered only now
+        stamps: list[int] = []
+
+        def spy(seq: int, value: float, seen_ns: int) -> None:
+            SerialAdcSensor._on_sample(sensor, seq, value, seen_ns)
+            stamps.append(sensor.sample.stamp_ns)
+
+        assert sensor.link is not None
+        sensor.link.on_sample = spy
         os.write(master, b"".join(codec.encode_sample(s, 1_200_000 + s) for s in (2, 3, 31)))
         time.sleep(0.002)
         sample = sensor.read()
         assert sample.status == OK, sample.reason
         assert sample.stamp_ns - first == pytest.approx(30e6, rel=0.05)  # 30 periods
+        # one period, pulled a little toward the late sighting (1/64 of the way)
+        assert 1_000_000 <= stamps[1] - stamps[0] <= 1_400_000
         assert sensor.seq_gaps == 27
         # a device that ran early (a frame seen before its predicted time) is stamped when seen
         time.sleep(0.002)
-        os.write(master, codec.encode_sample(200, 1_200_000))
+        os.write(master, codec.encode_sample(40, 1_200_000))
         time.sleep(0.002)
         seen_bound = time.monotonic_ns()
         assert sensor.read().stamp_ns <= seen_bound
