@@ -516,8 +516,9 @@ def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
         sensor.read()
         drained = time.monotonic_ns()
         os.write(master, codec.encode_sample(1, 1_200_000))
-        time.sleep(0.002)
-        first = sensor.read().stamp_ns
+        while sensor.frames == 0:  # seen as soon as it can be: the device's clock anchors here
+            sensor.read()
+        first = sensor.sample.stamp_ns
         assert drained - 2_000_000 <= first <= time.monotonic_ns()
         time.sleep(0.03)  # frames 2..31 "converted" meanwhile, delivered only now
         stamps: list[int] = []
@@ -533,8 +534,8 @@ def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
         sample = sensor.read()
         assert sample.status == OK, sample.reason
         assert sample.stamp_ns - first == pytest.approx(30e6, rel=0.05)  # 30 periods
-        # one period, pulled a little toward the late sighting (1/64 of the way)
-        assert 1_000_000 <= stamps[1] - stamps[0] <= 1_400_000
+        # one period, pulled toward the sighting (some 32 ms later) by 1/64 of the way
+        assert 1_000_000 <= stamps[1] - stamps[0] <= 1_000_000 + 40_000_000 // 64
         assert sensor.seq_gaps == 27
         # a device that ran early (a frame seen before its predicted time) is stamped when seen
         time.sleep(0.002)

@@ -172,8 +172,10 @@ def test_disconnect_fails_writes_without_raising() -> None:
 def test_shares_the_port_with_the_adc(port: tuple[int, str]) -> None:
     """One board: ADC samples and DAC status frames interleaved on one link."""
     master, path = port
-    adc_opts = _validate(SerialAdcSensor.OPTIONS, {"port": path, "open_timeout_s": 0.0},
-                         "sensor")
+    # the frames below are read 5 ms after they were written: honestly that old
+    adc_opts = _validate(SerialAdcSensor.OPTIONS, {"port": path, "open_timeout_s": 0.0,
+                                                   "stale_after_ms": 200.0,
+                                                   "fault_after_ms": 1000.0}, "sensor")
     with SerialAdcSensor(adc_opts, {}) as adc:
         dac = SerialDacOutput(options(path, status_timeout_ms=1000.0), {})
         dac.open()
