@@ -163,9 +163,12 @@ class CanAnalogOutput:
         if shared is None:
             return
         self.shared = None
-        for can_id in self._subscribed:
-            shared.unsubscribe(can_id)
-        can_bus.release(shared)
+        try:
+            for can_id in self._subscribed:
+                shared.unsubscribe(can_id)
+            can_bus.release(shared)
+        except Exception:  # noqa: S110 - closing must not raise; the bus is let go either way
+            pass
 
     # -- inputs -------------------------------------------------------------------------------
 
@@ -203,11 +206,15 @@ class CanAnalogOutput:
         frame[off + 1] = c >> 8
         if self.enable_mode == "byte":
             frame[self.options["enable_byte"]] = 1 if self.enabled else 0
-        if shared.send(self.ao_id, frame):
-            self.writes += 1
-            return True
-        self.fault = shared.send_error
-        return False
+        if not shared.send(self.ao_id, frame):
+            self.fault = shared.send_error
+            return False
+        if shared.health.bus_off:
+            # sent to a controller that is off the bus: it cannot have reached the module
+            self.fault = shared.health.fault
+            return False
+        self.writes += 1
+        return True
 
     def write_volts(self, volts: float) -> bool:
         try:
@@ -228,7 +235,7 @@ class CanAnalogOutput:
             self.fault = None
             return True
         except Exception as exc:  # the cycle must go on
-            self.fault = f"CAN AO error: {exc!r}"
+            self.fault = f"CAN AO error: {type(exc).__name__}: {exc}"
             return False
 
     def set_enable(self, on: bool) -> bool:
@@ -248,14 +255,31 @@ class CanAnalogOutput:
                 ok = shared.send(self.en_id, self.en_frame)
                 if not ok:
                     self.fault = shared.send_error
+                elif shared.health.bus_off:
+                    ok = False
+                    self.fault = shared.health.fault
             if ok:
                 self.fault = None
             return ok
         except Exception as exc:
-            self.fault = f"CAN AO error: {exc!r}"
+            self.fault = f"CAN AO error: {type(exc).__name__}: {exc}"
             return False
 
     def read_fault(self) -> bool | None:
+        try:
+            return self._read_fault()
+        except Exception as exc:  # the cycle must go on: unreadable, with the reason
+            self.fault = f"CAN AO error: {type(exc).__name__}: {exc}"
+            return None
+
+    def read_monitor_volts(self) -> float | None:
+        try:
+            return self._read_monitor_volts()
+        except Exception as exc:
+            self.fault = f"CAN AO error: {type(exc).__name__}: {exc}"
+            return None
+
+    def _read_fault(self) -> bool | None:
         if self.options["fault_cob_id"] is None:
             return None
         now = time.monotonic_ns()
@@ -268,7 +292,7 @@ class CanAnalogOutput:
             self.fault_input == 1
         return active
 
-    def read_monitor_volts(self) -> float | None:
+    def _read_monitor_volts(self) -> float | None:
         if self.options["monitor_cob_id"] is None:
             return None
         now = time.monotonic_ns()

@@ -14,6 +14,11 @@ Reception, two strategies (``rx``), both bounded so a cycle never waits on the b
   ``rx_budget_us``. No thread, no GIL contention, but the interface's parsing cost lands in
   the cycle. ``tools/bench_serial_can.py`` measures both.
 
+Frame types: only classic standard-id (11-bit) data frames are data. Extended (29-bit),
+remote and CAN FD frames are ignored (counted), whatever their id: an extended frame or an
+error frame whose id happens to read 0x185 is not node 5's TPDO. Error frames feed the bus
+health (:class:`BusHealth`), which the drivers on the bus report as a fault.
+
 Frames are handed, in the cycle's thread, to the handler subscribed to their COB-ID.
 Timestamps are CLOCK_MONOTONIC: the interface's own timestamp (``time.time()`` based in
 python-can; kernel receive time on socketcan) mapped onto it, else the time of receipt.
@@ -57,6 +62,69 @@ OPERATIONAL = 0x05
 PRE_OPERATIONAL = 0x7F
 STATE_NAMES = {BOOTUP: "boot-up", STOPPED: "stopped", OPERATIONAL: "operational",
                PRE_OPERATIONAL: "pre-operational"}
+
+
+# An error frame's class in the queue: its id with this bit, beyond any 29-bit id, so the
+# dispatch stays one dict lookup for data frames.
+ERROR_KEY = 1 << 30
+
+# SocketCAN error frame classes (linux/can/error.h): python-can keeps them in the error
+# frame's arbitration_id (the low 11 bits: the error frame carries no EFF flag).
+ERR_CRTL = 0x004  # controller problem, detail in data[1]
+ERR_BUSOFF = 0x040
+ERR_RESTARTED = 0x100
+ERR_CNT = 0x200  # TX / RX error counters in data[6] / data[7]
+CRTL_RX_WARNING = 0x04
+CRTL_TX_WARNING = 0x08
+CRTL_RX_PASSIVE = 0x10
+CRTL_TX_PASSIVE = 0x20
+CRTL_ACTIVE = 0x40  # back to error active
+ERROR_PASSIVE_COUNT = 128  # CAN 2.0: an error counter at 128 or more is error passive
+
+
+class BusHealth:
+    """The controller's state as error frames tell it (SocketCAN's encoding).
+
+    * bus off (class BUSOFF): a fault, latched until the bus is reopened -- the controller
+      stopped sending and receiving, frames were lost, and a restart does not bring them back;
+    * error passive (class CRTL with RX/TX_PASSIVE, or an error counter >= 128 with CNT): a
+      fault until a CRTL "back to error active" report;
+    * warnings and every other error frame (protocol, ACK, bus errors, an interface's own
+      encoding): counted, not a fault by themselves -- the PDO age and the heartbeat catch
+      their effect.
+    """
+
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.bus_off = False
+        self.passive = False
+        self.fault: str | None = None
+        self.error_frames = 0
+        self.warnings = 0
+
+    def on_error_frame(self, err_class: int, data: bytearray) -> None:
+        self.error_frames += 1
+        d1 = data[1] if len(data) > 1 else 0
+        if err_class & ERR_BUSOFF:
+            self.bus_off = True
+        if err_class & ERR_CRTL:
+            if d1 & (CRTL_RX_PASSIVE | CRTL_TX_PASSIVE):
+                self.passive = True
+            elif d1 & CRTL_ACTIVE:
+                self.passive = False
+            if d1 & (CRTL_RX_WARNING | CRTL_TX_WARNING):
+                self.warnings += 1
+        if err_class & ERR_CNT and len(data) >= 8 and \
+                max(data[6], data[7]) >= ERROR_PASSIVE_COUNT:
+            self.passive = True
+        if self.bus_off:
+            self.fault = "CAN bus off (error frame): controller off the bus"
+        elif self.passive:
+            self.fault = "CAN controller error passive (error frame)"
+        else:
+            self.fault = None
 
 
 def bus_options(default_node: int) -> dict[str, Any]:
@@ -136,11 +204,7 @@ class _Listener:
     def __call__(self, msg: can.Message) -> None:
         if self.priority:
             self._realtime()
-        shared = self.shared
-        q = shared.rx_queue
-        if len(q) == q.maxlen:
-            shared.rx_overflows += 1
-        q.append((msg.arbitration_id, msg.data, shared.stamp_of(msg)))
+        self.shared.enqueue(msg)
 
     def on_error(self, exc: Exception) -> None:
         shared = self.shared
@@ -167,6 +231,7 @@ class SharedBus:
         self.rx_priority = settings["rx_priority"]
         self.rx_sched = "not requested" if self.poll or not self.rx_priority else "pending"
         self.handlers: dict[int, Handler] = {}
+        self.health = BusHealth()
         self.users = 0
         self.error: str | None = None  # reception failed for good (adapter gone)
         self.send_error: str | None = None  # the last send that failed (None after a success)
@@ -174,6 +239,7 @@ class SharedBus:
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._messages: dict[int, can.Message] = {}
         self.rx_frames = 0
+        self.rx_ignored = 0  # extended, remote and FD frames: never data here
         self.rx_overflows = 0
         self.rx_budget_hits = 0
         self.tx_frames = 0
@@ -195,6 +261,7 @@ class SharedBus:
             kwargs["timeout"] = 0.0 if self.poll else 0.001
         self.bus = can.Bus(interface=s["interface"], channel=s["channel"], **kwargs)
         self.error = None
+        self.health.reset()
         if not self.poll:
             self.notifier = can.Notifier(self.bus, [_Listener(self, self.rx_priority)],
                                          timeout=0.05)
@@ -222,6 +289,39 @@ class SharedBus:
                 return stamp
         return now
 
+    def key_of(self, msg: can.Message) -> int:
+        """The dispatch key of a received frame: its id for a standard data frame,
+        ``ERROR_KEY | class`` for an error frame, -1 for a frame that is never data here."""
+        if msg.is_error_frame:
+            return ERROR_KEY | (msg.arbitration_id & 0x1FFFFFFF)
+        if msg.is_extended_id or msg.is_remote_frame or msg.is_fd:
+            self.rx_ignored += 1
+            return -1
+        return msg.arbitration_id
+
+    def enqueue(self, msg: can.Message) -> None:
+        """Notifier side: classify, stamp, append to the bounded deque; never blocks.
+
+        Also how a test or the fault matrix hands the bus a frame its interface cannot carry
+        (SLCAN has no error frames): the same path a received frame takes."""
+        key = self.key_of(msg)
+        if key < 0:
+            return
+        q = self.rx_queue
+        if len(q) == q.maxlen:
+            self.rx_overflows += 1
+        q.append((key, msg.data, self.stamp_of(msg)))
+
+    def _dispatch_other(self, key: int, data: bytearray) -> None:
+        if key & ERROR_KEY:
+            self.health.on_error_frame(key & 0x7FF, data)
+
+    @property
+    def fault(self) -> str | None:
+        """Why the drivers on this bus cannot trust it: reception failed, or error frames
+        say the controller is error passive or off the bus."""
+        return self.error or self.health.fault
+
     def subscribe(self, can_id: int, handler: Handler) -> None:
         if can_id in self.handlers and self.handlers[can_id] is not handler:
             raise ValueError(f"COB-ID {can_id:#05x} is already read by another driver")
@@ -236,14 +336,16 @@ class SharedBus:
         self.last_service_ns = start
         handlers = self.handlers
         n = 0
+        q = self.rx_queue
+        while q:  # bounded by the deque's length (the notifier, or enqueue())
+            can_id, data, stamp = q.popleft()
+            handler = handlers.get(can_id)
+            if handler is not None:
+                handler(data, stamp)
+            elif can_id & ERROR_KEY:
+                self._dispatch_other(can_id, data)
+            n += 1
         if not self.poll:
-            q = self.rx_queue
-            while q:
-                can_id, data, stamp = q.popleft()
-                handler = handlers.get(can_id)
-                if handler is not None:
-                    handler(data, stamp)
-                n += 1
             self.rx_frames += n
             return n
         bus = self.bus
@@ -268,9 +370,12 @@ class SharedBus:
                 continue
             empty = 0
             n += 1
-            handler = handlers.get(msg.arbitration_id)
+            key = self.key_of(msg)
+            handler = handlers.get(key)
             if handler is not None:
                 handler(msg.data, self.stamp_of(msg))
+            elif key >= 0 and key & ERROR_KEY:
+                self._dispatch_other(key, msg.data)
             if time.monotonic_ns() > deadline:
                 self.rx_budget_hits += 1
                 break

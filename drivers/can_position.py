@@ -11,7 +11,11 @@ Watched every cycle, never blocking (reception: :mod:`drivers.can_bus`):
 * the heartbeat (0x700 + node): FAULT when none for ``heartbeat_timeout_ms`` or when the node
   says it is not operational (0x05);
 * a boot-up message (0x700 + node, data [00]) after the node was seen: the node reset, and
-  with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened.
+  with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened;
+* the bus health from error frames (:class:`drivers.can_bus.BusHealth`): error passive or
+  bus off is a FAULT with that reason.
+
+Only standard-id data frames of the configured COB-IDs are read (drivers/can_bus.py).
 """
 
 from __future__ import annotations
@@ -21,8 +25,9 @@ import time
 from typing import Any, ClassVar
 
 from ehss_rt.drivers import can_bus
-from ehss_rt.drivers.base import FAULT, OK, STALE, Driver, PositionSample
+from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 from ehss_rt.drivers.device_clock import DeviceClock
+from ehss_rt.drivers.sample_age import AgeLimits
 
 from ehss_rt.schema import Key
 
@@ -91,8 +96,9 @@ class CanPositionSensor(Driver):
                                            options["byte_order"]).unpack_from
         self.scale = options["scale_m_per_count"]
         self.offset_m = options["offset_m"]
-        self.stale_ns = int(options["stale_after_ms"] * 1e6)
-        self.fault_ns = int(options["fault_after_ms"] * 1e6)
+        self.ages = AgeLimits(options["stale_after_ms"], options["fault_after_ms"], "PDO")
+        self.stale_ns = self.ages.stale_ns
+        self.fault_ns = self.ages.fault_ns
         self.sync_ns = int(options["sync_period_us"] * 1000)
         self.heartbeat = can_bus.Heartbeat(self.node, options["heartbeat_timeout_ms"])
         # one PDO per event-timer period (or per SYNC): see drivers/device_clock.py
@@ -101,9 +107,6 @@ class CanPositionSensor(Driver):
         self.clock = DeviceClock(period_ns, self.fault_ns)
         self.shared: can_bus.SharedBus | None = None
         self.sample = PositionSample()
-        self._r_stale = f"newest PDO older than {options['stale_after_ms']} ms"
-        self._r_timeout = f"no PDO for {options['fault_after_ms']} ms"
-        self._r_none = "no PDO yet"
         self._r_restart = "SYNC restarted, waiting for its PDO"
         self._r_short = f"PDO shorter than {self.need} bytes"
         self._reset()
@@ -169,9 +172,12 @@ class CanPositionSensor(Driver):
         if shared is None:
             return
         self.shared = None
-        shared.unsubscribe(self.pdo_id)
-        shared.unsubscribe(self.hb_id)
-        can_bus.release(shared)
+        try:
+            shared.unsubscribe(self.pdo_id)
+            shared.unsubscribe(self.hb_id)
+            can_bus.release(shared)
+        except Exception:  # noqa: S110 - closing must not raise; the bus is let go either way
+            pass
 
     # -- reception ------------------------------------------------------------------------------
 
@@ -216,34 +222,25 @@ class CanPositionSensor(Driver):
             shared.service()
             now = time.monotonic_ns()
             stamp = sample.stamp_ns
-            sample.age_ns = now - stamp if stamp else 0
             hb = self.heartbeat.problem(now)
-            if shared.error is not None:
+            bus_fault = shared.fault
+            if bus_fault is not None:
+                sample.age_ns = now - stamp if stamp else 0
                 sample.status = FAULT
-                sample.reason = shared.error
+                sample.reason = bus_fault
             elif hb is not None:
+                sample.age_ns = now - stamp if stamp else 0
                 sample.status = FAULT
                 sample.reason = hb
             elif 0 < stamp < self.sync_restart_ns and now - self.sync_restart_ns <= self.fault_ns:
+                sample.age_ns = now - stamp
                 sample.status = STALE
                 sample.reason = self._r_restart
-            elif not stamp:
-                if now - self.opened_ns > self.fault_ns and self.opened_ns:
-                    sample.status = FAULT
-                    sample.reason = self._r_short if self.short else self._r_timeout
-                else:
-                    sample.status = STALE
-                    sample.reason = self._r_none
-            elif sample.age_ns > self.fault_ns:
-                sample.status = FAULT
-                sample.reason = self._r_short if self.short else self._r_timeout
-            elif sample.age_ns > self.stale_ns:
-                sample.status = STALE
-                sample.reason = self._r_stale
+            elif self.short:
+                self.ages.classify(sample, now, self.opened_ns, self._r_short)
             else:
-                sample.status = OK
-                sample.reason = ""
+                self.ages.classify(sample, now, self.opened_ns)
         except Exception as exc:  # the cycle must go on; the supervisor trips on FAULT
             sample.status = FAULT
-            sample.reason = f"CAN position driver error: {exc!r}"
+            sample.reason = f"CAN position driver error: {type(exc).__name__}: {exc}"
         return sample

@@ -104,8 +104,11 @@ class SerialDacOutput:
         if link is None:
             return
         self.link = None
-        link.on_status = None
-        serial_link.release(link)
+        try:
+            link.on_status = None
+            serial_link.release(link)
+        except Exception:  # noqa: S110 - closing must not raise; the port is let go either way
+            pass
 
     def _on_status(self, seq: int, flags: int, monitor: int, stamp_ns: int) -> None:
         self.status_seq = seq
@@ -147,7 +150,7 @@ class SerialDacOutput:
             self.counts = self.counts_for(volts)
             return self._send()
         except Exception as exc:  # the cycle must go on
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return False
 
     def set_enable(self, on: bool) -> bool:
@@ -155,7 +158,7 @@ class SerialDacOutput:
             self.enabled = bool(on)
             return self._send()
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return False
 
     def _fresh_status(self) -> bool:
@@ -186,7 +189,7 @@ class SerialDacOutput:
                 return True
             return bool(flags & codec.STATUS_FAULT)
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return None
 
     def read_monitor_volts(self) -> float | None:
@@ -197,5 +200,5 @@ class SerialDacOutput:
                 return None
             return self.monitor_counts * self.fs_v / self.fs_counts
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return None

@@ -11,7 +11,14 @@ disables the valve when DAC frames stop.
 Faults (``options["fault"] = "KIND@T"``, T in seconds from the ready line): ``exit`` (the
 board disappears: the pty closes), ``stop`` (silent: nothing sent, nothing answered),
 ``garbage`` (bad CRCs and stray bytes), ``ne43`` (the transmitter current drops to 2 mA, a
-broken wire), ``freeze_seq`` (the sequence counter stops while values keep coming).
+broken wire), ``freeze_seq`` (the sequence counter stops while values keep coming),
+``backlog`` (the board's transmitter stalls for 600 ms at a time and then releases everything
+it held at once: a burst of old frames, more than the pty takes at 1 kHz, as after a USB
+adapter's hiccup), ``late_reply`` (every poll is answered 12 ms late: after the driver's
+reply timeout, so the reply belongs to an older poll than the one outstanding).
+
+Poll replies: a binary REQUEST's reply carries the request's sequence number (so a reply
+names the poll it answers); an ASCII reply carries the board's conversion counter.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ from ehss_rt.hil.core import RealTimePlant
 from ehss_rt.hil.pty_server import SERIAL_FAULTS, Fault, ReceivedLog, serve_device
 
 BROKEN_WIRE_MA = 2.0
+BACKLOG_HOLD_S = 0.6  # fault "backlog": the transmitter holds its output this long
+LATE_REPLY_S = 0.012  # fault "late_reply": added to every poll's reply time
 
 
 def _sensor_options(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -82,7 +91,9 @@ class SerialBoard:
         self.seq = 0
         self.next_sample = 0.0
         self.grid0 = 0.0  # the board clock's zero: conversion slot k is at grid0 + k period
-        self.replies_due: list[float] = []
+        self.replies_due: list[tuple[float, int | None]] = []  # (due, request seq)
+        self.held = bytearray()  # fault "backlog": what the stalled transmitter holds
+        self.hold_until = 0.0
         self.watchdog_s = 0.0
         self.safe_counts = 0
         self.last_dac = 0.0
@@ -99,13 +110,18 @@ class SerialBoard:
     def _t(self, now: float) -> float:
         return now - self.t0
 
-    def _sample_bytes(self, now: float, slot: int | None = None) -> bytes:
+    def _sample_bytes(self, now: float, slot: int | None = None,
+                      request_seq: int | None = None) -> bytes:
         t = self._t(now)
         if not self.fault.active("freeze_seq", t):
             # streaming: the number of the conversion slot on the board's own clock, so a
             # slot this process missed (it is not hardware) shows as a gap, as a board that
-            # could not send a conversion would show it; polling: one conversion per request
-            self.seq = (slot if slot is not None else self.seq + 1) & 0xFF
+            # could not send a conversion would show it; binary polling: the request's own
+            # number; ASCII polling: one conversion per request
+            if request_seq is not None:
+                self.seq = request_seq
+            else:
+                self.seq = (slot if slot is not None else self.seq + 1) & 0xFF
         if self.fault.active("ne43", t) and self.ma:
             signal = BROKEN_WIRE_MA
         else:
@@ -133,7 +149,9 @@ class SerialBoard:
         if not self.poll:
             nxt = min(nxt, self.next_sample)
         if self.replies_due:
-            nxt = min(nxt, self.replies_due[0])
+            nxt = min(nxt, self.replies_due[0][0])
+        if self.hold_until:
+            nxt = min(nxt, self.hold_until)
         if self.watchdog_s and not self.watchdog_tripped and self.last_dac:
             nxt = min(nxt, self.last_dac + self.watchdog_s)
         return nxt
@@ -149,9 +167,19 @@ class SerialBoard:
             slot = int((now - self.grid0) / self.period)
             self.out += self._sample_bytes(now, slot)
             self.next_sample = self.grid0 + (slot + 1) * self.period
-        while self.replies_due and self.replies_due[0] <= now:
-            self.replies_due.pop(0)
-            self.out += self._sample_bytes(now)
+        while self.replies_due and self.replies_due[0][0] <= now:
+            _, request_seq = self.replies_due.pop(0)
+            self.out += self._sample_bytes(now, request_seq=request_seq)
+        if self.fault.active("backlog", t):
+            # the transmitter stalls: everything queued stays in its FIFO until released
+            self.held += self.out
+            self.out.clear()
+            if not self.hold_until:
+                self.hold_until = now + BACKLOG_HOLD_S
+            elif now >= self.hold_until:
+                self.out += self.held
+                self.held.clear()
+                self.hold_until = now + BACKLOG_HOLD_S
         if (self.watchdog_s and self.last_dac and not self.watchdog_tripped
                 and now - self.last_dac > self.watchdog_s):
             # the board's own watchdog: no DAC frame in time, so centre and disable
@@ -186,7 +214,11 @@ class SerialBoard:
             if kind == codec.ASCII_POLL or (kind == codec.BINARY
                                             and scanner.ftype == codec.REQUEST):
                 if self.poll:
-                    self.replies_due.append(now + self.reply_delay)
+                    delay = self.reply_delay
+                    if self.fault.active("late_reply", t):
+                        delay += LATE_REPLY_S
+                    self.replies_due.append((now + delay, scanner.seq if kind == codec.BINARY
+                                             else None))
             elif kind == codec.BINARY and scanner.ftype == codec.DAC and self.dac is not None:
                 flags, counts = scanner.fields
                 self._dac(scanner.seq, bool(flags & codec.DAC_ENABLE), counts, now)
