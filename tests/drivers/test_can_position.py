@@ -9,12 +9,13 @@ from typing import Any
 
 import can
 import pytest
-from can_node import VirtualNode, channel_name
 from ehss_rt.drivers import can_bus as cb
 from ehss_rt.drivers.base import FAULT, OK, STALE
 from ehss_rt.drivers.can_position import CanPositionSensor, encode_position, position_struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from peers import can_peer as co
+from peers.can_peer import CanPeer, channel_name
 
 from ehss_rt.config import _validate
 
@@ -28,8 +29,8 @@ def options(channel: str, **over: Any) -> dict[str, Any]:
 
 
 @pytest.fixture
-def node() -> Iterator[VirtualNode]:
-    n = VirtualNode(channel_name(), NODE)
+def node() -> Iterator[CanPeer]:
+    n = CanPeer(channel_name(), NODE)
     try:
         yield n
     finally:
@@ -77,13 +78,13 @@ def test_known_payload() -> None:
 def test_decoding_through_the_bus(fmt: tuple[int, bool, str, int], counts: int, scale: float,
                                   offset_m: float) -> None:
     size, signed, order, offset = fmt
-    n = VirtualNode(channel_name(), NODE)
+    n = CanPeer(channel_name(), NODE)
     try:
         opts = options(n.channel, size=size, signed=signed,
                        byte_order=order, byte_offset=offset, scale_m_per_count=scale,
                        offset_m=offset_m, nmt_start=False)
         with CanPositionSensor(opts, {}) as sensor:
-            n.send(cb.TPDO1 + NODE, encode_position(counts, size, signed, order, offset, 8))
+            n.send(co.TPDO1 + NODE, co.position_payload(counts, size, signed, order, offset, 8))
             sample = settle(sensor, lambda s: s.status == OK)
             assert sample.status == OK, sample.reason
             assert sample.position_m == pytest.approx(counts * scale + offset_m)
@@ -92,25 +93,25 @@ def test_decoding_through_the_bus(fmt: tuple[int, bool, str, int], counts: int, 
 
 
 @pytest.mark.parametrize("rx", ["poll", "notifier"])
-def test_open_sends_nmt_start_and_reads(node: VirtualNode, rx: str) -> None:
+def test_open_sends_nmt_start_and_reads(node: CanPeer, rx: str) -> None:
     opts = options(node.channel, rx=rx, heartbeat_timeout_ms=500.0)
     with CanPositionSensor(opts, {}) as sensor:
         deadline = time.monotonic() + 2.0
-        while node.state != cb.OPERATIONAL and time.monotonic() < deadline:
+        while node.state != co.OPERATIONAL and time.monotonic() < deadline:
             time.sleep(0.001)
-        assert node.frames(cb.NMT) == [bytes([cb.NMT_START, NODE])]
+        assert node.frames(co.NMT) == [bytes([co.NMT_START, NODE])]
         node.heartbeat()
-        node.send(cb.TPDO1 + NODE, encode_position(123_456, 4, False, "little"))
+        node.send(co.TPDO1 + NODE, co.position_payload(123_456, 4, False, "little"))
         sample = settle(sensor, lambda s: s.status == OK)
         assert sample.status == OK, sample.reason
         assert sample.position_m == pytest.approx(0.123456)
         assert 0 <= sample.age_ns < 10**9
 
 
-def test_custom_cob_id_and_short_pdo(node: VirtualNode) -> None:
+def test_custom_cob_id_and_short_pdo(node: CanPeer) -> None:
     opts = options(node.channel, pdo_cob_id=0x1A5, fault_after_ms=20.0)
     with CanPositionSensor(opts, {}) as sensor:
-        node.send(cb.TPDO1 + NODE, encode_position(1, 4, False, "little"))  # not ours
+        node.send(co.TPDO1 + NODE, co.position_payload(1, 4, False, "little"))  # not ours
         node.send(0x1A5, b"\x01\x02")  # too short for 4 bytes
         time.sleep(0.03)
         sample = settle(sensor)
@@ -118,7 +119,7 @@ def test_custom_cob_id_and_short_pdo(node: VirtualNode) -> None:
         assert sensor.short_pdos == 1 and sensor.pdos == 0
 
 
-def test_sdo_setup_writes_the_pdo_and_heartbeat_objects(node: VirtualNode) -> None:
+def test_sdo_setup_writes_the_pdo_and_heartbeat_objects(node: CanPeer) -> None:
     opts = options(node.channel, rx="notifier", sdo_setup=True,
                    transmission="sync", event_timer_ms=2, heartbeat_period_ms=50)
     with CanPositionSensor(opts, {}):
@@ -127,7 +128,7 @@ def test_sdo_setup_writes_the_pdo_and_heartbeat_objects(node: VirtualNode) -> No
 
 
 def test_sdo_setup_without_answer_fails_open() -> None:
-    n = VirtualNode(channel_name(), NODE, answer_sdo=False)
+    n = CanPeer(channel_name(), NODE, answer_sdo=False)
     try:
         opts = options(n.channel, sdo_setup=True, sdo_timeout_ms=20.0)
         sensor = CanPositionSensor(opts, {})
@@ -138,12 +139,12 @@ def test_sdo_setup_without_answer_fails_open() -> None:
         n.close()
 
 
-def test_sync_producer_and_synchronous_pdo(node: VirtualNode) -> None:
+def test_sync_producer_and_synchronous_pdo(node: CanPeer) -> None:
     counter = [0]
 
     def on_sync() -> None:
         counter[0] += 1
-        node.send(cb.TPDO1 + NODE, encode_position(counter[0], 4, False, "little"))
+        node.send(co.TPDO1 + NODE, co.position_payload(counter[0], 4, False, "little"))
 
     node.on_sync = on_sync
     opts = options(node.channel, transmission="sync", sync_period_us=1000.0,
@@ -154,16 +155,16 @@ def test_sync_producer_and_synchronous_pdo(node: VirtualNode) -> None:
             time.sleep(0.0015)
         sample = settle(sensor, lambda s: s.status == OK)
         assert sensor.syncs >= 20
-        assert sensor.syncs - 2 <= len(node.frames(cb.SYNC)) <= sensor.syncs  # in flight
-        assert all(f == b"" for f in node.frames(cb.SYNC))
+        assert sensor.syncs - 2 <= len(node.frames(co.SYNC)) <= sensor.syncs  # in flight
+        assert all(f == b"" for f in node.frames(co.SYNC))
         assert sample.position_m >= 15  # the newest reply to a SYNC
 
 
-def test_stale_then_fault_by_pdo_age(node: VirtualNode) -> None:
+def test_stale_then_fault_by_pdo_age(node: CanPeer) -> None:
     opts = options(node.channel, stale_after_ms=5.0, fault_after_ms=30.0)
     with CanPositionSensor(opts, {}) as sensor:
         assert sensor.read().status == STALE  # none yet
-        node.send(cb.TPDO1 + NODE, encode_position(1000, 4, False, "little"))
+        node.send(co.TPDO1 + NODE, co.position_payload(1000, 4, False, "little"))
         assert settle(sensor, lambda s: s.status == OK).status == OK
         time.sleep(0.012)
         sample = sensor.read()
@@ -174,56 +175,56 @@ def test_stale_then_fault_by_pdo_age(node: VirtualNode) -> None:
 
 
 @pytest.mark.parametrize("rx", ["poll", "notifier"])
-def test_heartbeat_lost(node: VirtualNode, rx: str) -> None:
+def test_heartbeat_lost(node: CanPeer, rx: str) -> None:
     opts = options(node.channel, rx=rx, heartbeat_timeout_ms=30.0,
                    stale_after_ms=1000.0, fault_after_ms=5000.0)
     with CanPositionSensor(opts, {}) as sensor:
-        node.heartbeat(cb.OPERATIONAL)
-        node.send(cb.TPDO1 + NODE, encode_position(1000, 4, False, "little"))
+        node.heartbeat(co.OPERATIONAL)
+        node.send(co.TPDO1 + NODE, co.position_payload(1000, 4, False, "little"))
         assert settle(sensor, lambda s: s.status == OK).status == OK
         time.sleep(0.06)
-        node.send(cb.TPDO1 + NODE, encode_position(1001, 4, False, "little"))  # PDOs go on
+        node.send(co.TPDO1 + NODE, co.position_payload(1001, 4, False, "little"))  # PDOs go on
         sample = settle(sensor, lambda s: sensor.pdos == 2)
         assert sample.status == FAULT and "heartbeat lost" in sample.reason
 
 
-def test_not_operational_is_a_fault(node: VirtualNode) -> None:
+def test_not_operational_is_a_fault(node: CanPeer) -> None:
     opts = options(node.channel, heartbeat_timeout_ms=1000.0)
     with CanPositionSensor(opts, {}) as sensor:
-        node.send(cb.TPDO1 + NODE, encode_position(1000, 4, False, "little"))
-        node.heartbeat(cb.PRE_OPERATIONAL)
+        node.send(co.TPDO1 + NODE, co.position_payload(1000, 4, False, "little"))
+        node.heartbeat(co.PRE_OPERATIONAL)
         sample = settle(sensor, lambda s: s.status == FAULT)
         assert sample.status == FAULT and "pre-operational" in sample.reason
-        node.heartbeat(cb.OPERATIONAL)
+        node.heartbeat(co.OPERATIONAL)
         assert settle(sensor, lambda s: s.status == OK).status == OK
 
 
 @pytest.mark.parametrize("rx", ["poll", "notifier"])
-def test_node_reset_mid_run_latches(node: VirtualNode, rx: str) -> None:
+def test_node_reset_mid_run_latches(node: CanPeer, rx: str) -> None:
     opts = options(node.channel, rx=rx, heartbeat_timeout_ms=1000.0)
     with CanPositionSensor(opts, {}) as sensor:
-        node.heartbeat(cb.OPERATIONAL)
-        node.send(cb.TPDO1 + NODE, encode_position(1000, 4, False, "little"))
+        node.heartbeat(co.OPERATIONAL)
+        node.send(co.TPDO1 + NODE, co.position_payload(1000, 4, False, "little"))
         assert settle(sensor, lambda s: s.status == OK).status == OK
-        node.heartbeat(cb.BOOTUP)  # the node rebooted
+        node.heartbeat(co.BOOTUP)  # the node rebooted
         sample = settle(sensor, lambda s: s.status == FAULT)
         assert sample.status == FAULT and "reset" in sample.reason
-        node.heartbeat(cb.OPERATIONAL)  # even operational again: its PDO setup is gone
-        node.send(cb.TPDO1 + NODE, encode_position(1001, 4, False, "little"))
+        node.heartbeat(co.OPERATIONAL)  # even operational again: its PDO setup is gone
+        node.send(co.TPDO1 + NODE, co.position_payload(1001, 4, False, "little"))
         sample = settle(sensor, lambda s: sensor.pdos == 2)
         assert sample.status == FAULT and "reset" in sample.reason
     with CanPositionSensor(opts, {}) as sensor:  # reopening clears it
-        node.heartbeat(cb.OPERATIONAL)
-        node.send(cb.TPDO1 + NODE, encode_position(1002, 4, False, "little"))
+        node.heartbeat(co.OPERATIONAL)
+        node.send(co.TPDO1 + NODE, co.position_payload(1002, 4, False, "little"))
         assert settle(sensor, lambda s: s.status == OK).status == OK
 
 
-def test_poll_reception_is_bounded_per_cycle(node: VirtualNode) -> None:
+def test_poll_reception_is_bounded_per_cycle(node: CanPeer) -> None:
     """A burst of 100 frames: each read() takes at most rx_max_frames of them."""
     opts = options(node.channel, rx_max_frames=8, rx_budget_us=1e5)
     with CanPositionSensor(opts, {}) as sensor:
         for i in range(100):
-            node.send(cb.TPDO1 + NODE, encode_position(i, 4, False, "little"))
+            node.send(co.TPDO1 + NODE, co.position_payload(i, 4, False, "little"))
         time.sleep(0.01)
         per_read = []
         shared = sensor.shared
@@ -237,14 +238,14 @@ def test_poll_reception_is_bounded_per_cycle(node: VirtualNode) -> None:
         assert sensor.read().position_m == pytest.approx(99e-6)
 
 
-def test_notifier_buffer_is_bounded(node: VirtualNode) -> None:
+def test_notifier_buffer_is_bounded(node: CanPeer) -> None:
     """The notifier deque keeps only the newest rx_buffer frames; newest value wins."""
     opts = options(node.channel, rx="notifier", rx_buffer=16)
     with CanPositionSensor(opts, {}) as sensor:
         shared = sensor.shared
         assert shared is not None
         for i in range(200):
-            node.send(cb.TPDO1 + NODE, encode_position(i, 4, False, "little"))
+            node.send(co.TPDO1 + NODE, co.position_payload(i, 4, False, "little"))
         deadline = time.monotonic() + 2.0
         while shared.rx_overflows + len(shared.rx_queue) < 200 - sensor.pdos and \
                 time.monotonic() < deadline:
@@ -255,14 +256,14 @@ def test_notifier_buffer_is_bounded(node: VirtualNode) -> None:
         assert shared.rx_overflows > 0
 
 
-def test_read_does_not_wait_for_frames(node: VirtualNode) -> None:
+def test_read_does_not_wait_for_frames(node: CanPeer) -> None:
     """Structural: many reads between slow PDOs see few distinct PDOs."""
     opts = options(node.channel, rx="notifier", stale_after_ms=1000.0,
                    fault_after_ms=5000.0)
     with CanPositionSensor(opts, {}) as sensor:
         reads = 0
         for i in range(5):
-            node.send(cb.TPDO1 + NODE, encode_position(i, 4, False, "little"))
+            node.send(co.TPDO1 + NODE, co.position_payload(i, 4, False, "little"))
             end = time.monotonic() + 0.02
             while time.monotonic() < end:
                 sensor.read()
@@ -273,7 +274,7 @@ def test_read_does_not_wait_for_frames(node: VirtualNode) -> None:
 
 
 @pytest.mark.parametrize("rx", ["poll", "notifier"])
-def test_bus_gone_read_never_raises(node: VirtualNode, rx: str) -> None:
+def test_bus_gone_read_never_raises(node: CanPeer, rx: str) -> None:
     opts = options(node.channel, rx=rx)
     sensor = CanPositionSensor(opts, {})
     sensor.open()
@@ -292,7 +293,7 @@ def test_bus_gone_read_never_raises(node: VirtualNode, rx: str) -> None:
     assert sensor.read().status == FAULT
 
 
-def test_shared_bus_settings_must_agree(node: VirtualNode) -> None:
+def test_shared_bus_settings_must_agree(node: CanPeer) -> None:
     ch = node.channel
     with CanPositionSensor(options(ch), {}):
         other = CanPositionSensor(options(ch, rx="notifier", node_id=6), {})
@@ -313,9 +314,9 @@ def test_virtual_bus_is_python_can() -> None:
         bus.shutdown()
 
 
-def test_sync_after_a_pause_is_stale_not_fault(node: VirtualNode) -> None:
+def test_sync_after_a_pause_is_stale_not_fault(node: CanPeer) -> None:
     """No read() for a while means no SYNC went out: STALE until the next PDO, not FAULT."""
-    node.on_sync = lambda: node.send(cb.TPDO1 + NODE, encode_position(7, 4, False, "little"))
+    node.on_sync = lambda: node.send(co.TPDO1 + NODE, co.position_payload(7, 4, False, "little"))
     opts = options(node.channel, transmission="sync", sync_period_us=1000.0,
                    fault_after_ms=20.0)
     with CanPositionSensor(opts, {}) as sensor:

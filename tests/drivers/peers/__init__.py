@@ -1,0 +1,1 @@
+"""Hostile test peers written from the protocol specs alone: nothing here imports ehss_rt."""
