@@ -18,13 +18,13 @@ the port (bounded: :data:`serial_link.SerialLink.MAX_DRAIN_CHUNKS`). What it gua
   one (reordered or replayed): rejected and counted, never taken as a 250-frame gap. After
   more than 128 device periods without a frame the window means nothing and the next frame
   is taken as new (its stamp is then bounded by the drain, as above).
-* Polling: one poll outstanding at a time, with a deadline (``reply_timeout_ms``). Binary
-  polls carry a sequence number and the reply must echo it; ASCII polls have none, so after a
-  timed-out poll or a late reply the next poll waits until the line has been quiet for one
-  ``reply_timeout_ms`` (no late reply can then be taken for a newer poll's). A reply after its
-  deadline, to another poll, or to none is discarded and counted (``late_replies``). The value
-  is stamped when its poll was sent: its age counts from the question, not the answer. A
-  timed-out poll refreshes nothing, so the value ages into STALE and FAULT.
+* Polling: one poll outstanding at a time, with a deadline (``reply_timeout_ms``). Every poll
+  carries a sequence number (binary REQUEST seq, ASCII ``?<seq>``) and its reply must echo
+  it: a late reply to an older poll can never pass for the current one's, however late.
+  A reply after its deadline, to another poll, or to none is discarded and counted
+  (``late_replies``). The value is stamped when its poll was sent: its age counts from the
+  question, not the answer. A timed-out poll refreshes nothing, so the value ages into STALE
+  and FAULT; the next poll (a new number) goes out at once.
 
 Status (the age rule is :mod:`drivers.sample_age`, shared with the CAN sensor):
 
@@ -169,16 +169,21 @@ class SerialAdcSensor(Driver):
         self.wire_ns = int(serial_link.wire_time_s(frame_bytes, options["baudrate"]) * 1e9)
         sync = self.settings["sync"]
         self._requests = [codec.encode_request(i, sync) for i in range(256)] \
-            if self.binary else [codec.ASCII_REQUEST] * 256
+            if self.binary else [codec.encode_ascii_request(i) for i in range(256)]
         self.sample = PositionSample()
         self.link: serial_link.SerialLink | None = None
         # fixed reasons: built once so a stale run allocates nothing per cycle
         self._r_not_open = "port not open"
-        self._r_restart = "polling restarted, waiting for a reply"
+        self._r_restart = ("polling restarted, waiting for a reply" if self.poll else
+                           "reading restarted, waiting for a frame taken since")
         self._r_poll_stale = (f"poll reply timed out ({options['reply_timeout_ms']} ms); "
                               f"newest value older than {options['stale_after_ms']} ms")
         self._r_poll_fault = (f"poll replies timed out: no valid reply for "
                               f"{options['fault_after_ms']} ms")
+        # a pause in read() longer than this is a restart (see read())
+        self.restart_after_ns = int(options["stale_after_ms"] * 1e6) if self.poll \
+            else self.window_ns
+        self.restart_slack_ns = 0 if self.poll else self.wire_ns + self.send_slack_ns
         self._reset()
 
     def _reset(self) -> None:
@@ -192,10 +197,9 @@ class SerialAdcSensor(Driver):
         self.outstanding = False
         self.req_seq = 0
         self.req_sent_ns = 0
-        self.quiet_until_ns = 0  # ASCII polling: no poll before the line is quiet again
         self.timeout_run = 0
         self.last_read_ns = 0
-        self.poll_restart_ns = 0
+        self.restart_ns = 0
         self.opened_ns = 0
         self.frames = 0  # valid frames accepted as new values
         self.seq_gaps = 0  # frames lost, from sequence numbers
@@ -225,7 +229,7 @@ class SerialAdcSensor(Driver):
         link.on_sample = self._on_sample
         link.on_bad = self._on_bad
         self.link = link
-        self.opened_ns = time.monotonic_ns()
+        self.opened_ns = self.last_read_ns = time.monotonic_ns()
         deadline = self.opened_ns + int(self.options["open_timeout_s"] * 1e9)
         while self.frames == 0 and time.monotonic_ns() < deadline and link.error is None:
             self.read()
@@ -278,20 +282,13 @@ class SerialAdcSensor(Driver):
                                                     earliest)
 
     def _on_reply(self, seq: int, value: float, stamp_ns: int) -> None:
-        if not self.outstanding or stamp_ns - self.req_sent_ns > self.reply_timeout_ns \
-                or (self.binary and seq != self.req_seq):
-            # late (its poll timed out), a duplicate, or not ours: discard, and on ASCII keep
-            # the next poll back until the line is quiet
+        if not self.outstanding or seq != self.req_seq \
+                or stamp_ns - self.req_sent_ns > self.reply_timeout_ns:
+            # late (its poll timed out), a duplicate, or not ours: discard
             self.late_replies += 1
-            self.quiet_until_ns = stamp_ns + self.reply_timeout_ns
             return
         self.outstanding = False
         self.timeout_run = 0
-        if self.have_seq and seq == self.last_seq and not self.binary:
-            # ASCII: the device's own conversion counter did not move
-            self.repeated += 1
-            self.repeats += 1
-            return
         self.have_seq = True
         self.last_seq = seq
         self.repeats = 0
@@ -331,8 +328,7 @@ class SerialAdcSensor(Driver):
             self.timeouts += 1
             self.timeout_run += 1
             self.outstanding = False
-            self.quiet_until_ns = now + self.reply_timeout_ns
-        if not self.outstanding and (self.binary or now >= self.quiet_until_ns):
+        if not self.outstanding:
             self.req_seq = (self.req_seq + 1) & 0xFF
             if link.write(self._requests[self.req_seq]):
                 self.outstanding = True
@@ -355,13 +351,15 @@ class SerialAdcSensor(Driver):
                 sample.status = FAULT
                 sample.reason = self._r_not_open
                 return sample
-            if self.poll:
-                now = time.monotonic_ns()
-                if now - self.last_read_ns > self.stale_ns:
-                    # read() was not called for a while (start-up): nobody polled, so the
-                    # newest reply is old through no fault of the device
-                    self.poll_restart_ns = now
-                self.last_read_ns = now
+            now = time.monotonic_ns()
+            if now - self.last_read_ns > self.restart_after_ns:
+                # read() was not called for a while (start-up, between open and the loop):
+                # polling, nobody asked, so the newest reply is old through no fault of the
+                # device; streaming, the sequence window lapsed, so the newest frame can only
+                # be dated from the last drain, long ago. STALE, not FAULT, until a value
+                # taken after this restart arrives.
+                self.restart_ns = now - self.restart_slack_ns
+            self.last_read_ns = now
             link.service()
             if self.poll and link.error is None:
                 self._poll_cycle(link)
@@ -380,7 +378,7 @@ class SerialAdcSensor(Driver):
             elif self.bad_run >= self.bad_fault:
                 sample.status = FAULT
                 sample.reason = f"{self.bad_run} bad frames in a row (last: {self.last_bad})"
-            elif 0 < stamp < self.poll_restart_ns and now - self.poll_restart_ns <= self.fault_ns:
+            elif 0 < stamp < self.restart_ns and now - self.restart_ns <= self.fault_ns:
                 sample.age_ns = now - stamp
                 sample.status = STALE
                 sample.reason = self._r_restart

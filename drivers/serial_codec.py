@@ -26,7 +26,10 @@ ASCII lines (ADC only)::
 
 ``value`` is a decimal integer or float in ADC counts (a device that reports engineering units
 uses an identity calibration); the CRC is CRC-16/MODBUS of the text between '$' and '*'.
-A poll request is the line ``?\\r\\n``.
+A poll request is the line ``?<seq>\\r\\n`` (e.g. ``?17``); the reply's ``<seq>`` is the
+poll's, so a reply names the poll it answers, as a binary reply echoes its REQUEST's seq.
+A bare ``?\\r\\n`` (no number) is still recognised by the device side (seq -1): such a device
+answers with its own counter, and the driver then rejects its replies (they match no poll).
 
 A sync byte must be >= 0x80 so that a binary frame can never be taken for ASCII text: the
 scanner below then handles a link carrying ASCII samples and binary DAC status frames at once.
@@ -52,7 +55,12 @@ STATUS_ENABLED = 0x01
 STATUS_FAULT = 0x02
 STATUS_WATCHDOG = 0x04
 
-ASCII_REQUEST = b"?\r\n"
+
+
+def encode_ascii_request(seq: int) -> bytes:
+    """The ASCII poll line carrying ``seq`` (0..255), which the reply echoes."""
+    return b"?%d\r\n" % (seq & 0xFF)
+
 
 _I32 = struct.Struct("<i")
 _DAC = struct.Struct("<Bh")
@@ -181,7 +189,7 @@ ASCII = 2
 BAD_CRC = 3
 GARBAGE = 4
 BAD_LINE = 5
-ASCII_POLL = 6  # a "?" request line (device side)
+ASCII_POLL = 6  # a "?<seq>" request line (device side); seq -1 if it carries none
 
 
 class FrameScanner:
@@ -286,7 +294,15 @@ class FrameScanner:
             if b == 0x3F and self.ascii_requests:  # '?'
                 if start != pos:
                     return self._garbage(start, pos)
-                self.pos = pos + 1
+                nl = buf.find(b"\n", pos, pos + 6)
+                if nl < 0:
+                    if n - pos >= 6:  # no "?<up to 3 digits>\r\n" here: garbage
+                        pos += 1
+                        continue
+                    break
+                digits = bytes(buf[pos + 1:nl]).rstrip(b"\r")
+                self.pos = nl + 1
+                self.seq = int(digits) if digits.isdigit() and int(digits) <= 255 else -1
                 self.kind = ASCII_POLL
                 return ASCII_POLL
             pos += 1

@@ -47,9 +47,9 @@ class SerialLink:
     # cycle): only the newest bytes matter ("newest frame wins"), so older ones are dropped
     # unparsed instead of costing a millisecond of parsing in one cycle.
     BACKLOG_KEEP = 256
-    # At most this many full reads per call (256 KiB): more means the input comes faster
+    # At most this many reads per call (up to 256 KiB): more means the input comes faster
     # than it can be read, and the call must still end (a total deadline on every read()).
-    MAX_DRAIN_CHUNKS = 64
+    MAX_DRAIN_READS = 64
 
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
@@ -64,7 +64,9 @@ class SerialLink:
         self.error: str | None = None  # the port failed (disconnect): latched until reopened
         self._rxbuf = bytearray(4096)
         self._rxview = memoryview(self._rxbuf)
-        self._tail = bytearray(self.BACKLOG_KEEP)
+        self._probe = bytearray(4096)
+        self._probe_view = memoryview(self._probe)
+        self._backlog = bytearray()
         self._drained_ns = 0  # when service() last started and then found the port empty
         self.rx_after_ns = 0  # the previous such time, as seen by the frames of this call
         self._poll = select.poll()
@@ -154,6 +156,16 @@ class SerialLink:
         except (OSError, ValueError):
             return False
 
+    def _read_into(self, view: memoryview) -> int:
+        """One non-blocking read: bytes read, 0 if none, -1 if the port failed."""
+        try:
+            return os.readv(self.fd, (view,))
+        except BlockingIOError:
+            return 0
+        except OSError as exc:
+            self._fail(f"port read failed: {exc.strerror or exc}")
+            return -1
+
     def service(self) -> int:
         """Drain everything that has arrived (never blocks) and dispatch the newest of it.
 
@@ -166,37 +178,11 @@ class SerialLink:
         if self.fd < 0 or self.error is not None:
             return 0
         start = time.monotonic_ns()
-        fd = self.fd
         view = self._rxview
-        size = len(self._rxbuf)
-        keep = self.BACKLOG_KEEP
-        tail = self._tail
-        total = 0
-        chunks = 0
-        n = 0
-        while True:
-            try:
-                n = os.readv(fd, (view,))
-            except BlockingIOError:
-                n = 0
-            except OSError as exc:
-                self._fail(f"port read failed: {exc.strerror or exc}")
-                return 0
-            total += n
-            if n < size:
-                break
-            # a full buffer: more may be waiting. Keep only this chunk's tail (a frame may
-            # straddle the next read) and read on.
-            chunks += 1
-            if chunks >= self.MAX_DRAIN_CHUNKS:
-                # the input arrives faster than it can be read: nothing seen in this call can
-                # be called the newest. Drop it; the sample ages into STALE / FAULT.
-                self.drain_capped += 1
-                self.backlog_dropped += total
-                self.scanner.clear()
-                return 0
-            tail[:] = view[size - keep:size]
-        if total == 0:
+        n = self._read_into(view)
+        if n < 0:
+            return 0
+        if n == 0:
             # pyserial sets VMIN = VTIME = 0, so an empty read returns 0, not EAGAIN; only a
             # hangup (USB unplugged, pty master closed) also shows as POLLHUP
             try:
@@ -208,21 +194,45 @@ class SerialLink:
             self.rx_after_ns = self._drained_ns
             self._drained_ns = start
             return 0
-        self.rx_bytes += total
+        # Read again until the port says empty: a tty hands over at most ~4 KiB per read and
+        # refills from the kernel's queue behind it, so one short read is no proof of an empty
+        # port. The common case costs one more (empty) read, into a second buffer.
+        m = self._read_into(self._probe_view)
+        if m < 0:
+            return 0
+        keep = self.BACKLOG_KEEP
         scanner = self.scanner
+        total = n + m
         first = False
-        if total > keep:
-            self.backlog_dropped += total - keep
-            scanner.clear()
-            if n >= keep:
-                scanner.feed(view[n - keep:n])
-            else:
-                scanner.feed(tail[n:])  # the older part of the newest `keep` bytes ...
-                scanner.feed(view[:n])  # ... and the last read
-            # the cut lands mid-frame: the first bytes are not the sender's garbage
-            first = True
-        else:
+        if m == 0 and n <= keep:
             scanner.feed(view[:n])
+        else:
+            data = self._backlog
+            data[:] = view[:n]
+            data += self._probe_view[:m]
+            reads = 2
+            while m > 0:
+                if len(data) > 8 * keep:
+                    del data[:len(data) - keep]
+                reads += 1
+                if reads > self.MAX_DRAIN_READS:
+                    # the input arrives faster than it can be read: nothing seen in this
+                    # call can be called the newest. Drop it; the sample ages into STALE.
+                    self.drain_capped += 1
+                    self.backlog_dropped += total
+                    scanner.clear()
+                    return 0
+                m = self._read_into(self._probe_view)
+                if m < 0:
+                    return 0
+                total += m
+                data += self._probe_view[:m]
+            self.backlog_dropped += max(0, total - keep)
+            scanner.clear()
+            scanner.feed(data[-keep:] if len(data) > keep else data)
+            # a cut lands mid-frame: the first bytes are not the sender's garbage
+            first = True
+        self.rx_bytes += total
         self.rx_after_ns = self._drained_ns
         self._drained_ns = start
         stamp = time.monotonic_ns()

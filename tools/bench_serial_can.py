@@ -77,7 +77,7 @@ def floor(cfg: dict[str, Any]) -> dict[str, Any]:
             request = codec.frame_len(codec.REQUEST, len(s["sync"]))
         else:
             sample = len(codec.encode_ascii(255, -2_000_000, s["ascii_checksum"]))
-            request = len(codec.ASCII_REQUEST)
+            request = len(codec.encode_ascii_request(255))
         baud = s["baudrate"]
         out: dict[str, Any] = {"baud": baud, "sample_bytes": sample,
                                "sample_wire_us": round(sample * 10 / baud * 1e6, 1)}

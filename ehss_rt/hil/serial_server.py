@@ -18,7 +18,7 @@ adapter's hiccup), ``late_reply`` (every poll is answered 12 ms late: after the 
 reply timeout, so the reply belongs to an older poll than the one outstanding).
 
 Poll replies: a binary REQUEST's reply carries the request's sequence number (so a reply
-names the poll it answers); an ASCII reply carries the board's conversion counter.
+names the poll it answers), and so does an ASCII ``?<seq>`` poll's reply line.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class SerialBoard:
         self.rng = random.Random(cfg["plant"]["seed"])
         sample_len = (len(codec.encode_ascii(255, -2_000_000, self.checksum)) if self.ascii
                       else codec.frame_len(codec.SAMPLE, len(self.sync)))
-        request_len = (len(codec.ASCII_REQUEST) if self.ascii
+        request_len = (len(codec.encode_ascii_request(255)) if self.ascii
                        else codec.frame_len(codec.REQUEST, len(self.sync)))
         self.reply_delay = wire_time_s(sample_len + request_len, s["baudrate"])
         dac = _dac_options(cfg)
@@ -116,8 +116,8 @@ class SerialBoard:
         if not self.fault.active("freeze_seq", t):
             # streaming: the number of the conversion slot on the board's own clock, so a
             # slot this process missed (it is not hardware) shows as a gap, as a board that
-            # could not send a conversion would show it; binary polling: the request's own
-            # number; ASCII polling: one conversion per request
+            # could not send a conversion would show it; polling: the request's own number
+            # (a bare ASCII "?" carries none: one conversion per request)
             if request_seq is not None:
                 self.seq = request_seq
             else:
@@ -217,7 +217,7 @@ class SerialBoard:
                     delay = self.reply_delay
                     if self.fault.active("late_reply", t):
                         delay += LATE_REPLY_S
-                    self.replies_due.append((now + delay, scanner.seq if kind == codec.BINARY
+                    self.replies_due.append((now + delay, scanner.seq if scanner.seq >= 0
                                              else None))
             elif kind == codec.BINARY and scanner.ftype == codec.DAC and self.dac is not None:
                 flags, counts = scanner.fields

@@ -7,7 +7,7 @@ The spec (the board's side of the link)::
     SAMPLE  0x01   board -> host, payload int32 counts
     REQUEST 0x02   host -> board, no payload: "send a sample"; the reply echoes its seq
     ASCII line:    $<seq>,<value>*<CRC-16/MODBUS of the text between '$' and '*', 4 hex>\\r\\n
-    ASCII poll:    ?\\r\\n
+    ASCII poll:    ?<seq>\\r\\n   the reply line's <seq> echoes it
 
 CRC-16/MODBUS: polynomial 0x8005 reflected (0xA001), initial value 0xFFFF, no final XOR;
 check value of "123456789" is 0x4B37. Computed here bit by bit, as the catalogue defines it.
@@ -108,8 +108,12 @@ def polls_in(data: bytes, sync: bytes = SYNC) -> list[int | None]:
                 out.append(body[1])
                 i += n
                 continue
-        if data[i] == 0x3F:  # '?'
-            out.append(None)
+        if data[i] == 0x3F:  # '?<seq>\r\n'
+            end = data.find(b"\n", i)
+            digits = data[i + 1:end].rstrip(b"\r") if end > 0 else b""
+            out.append(int(digits) if digits.isdigit() else None)
+            i = end + 1 if end > 0 else i + 1
+            continue
         i += 1
     return out
 
@@ -212,8 +216,8 @@ class Streamer:
 
 
 class Poller:
-    """A board answering polls from its own thread: after ``delay_s``, with the request's
-    seq (binary) or its own counter (ASCII), optionally a wrong seq or twice.
+    """A board answering polls from its own thread: after ``delay_s``, echoing the poll's
+    seq (binary REQUEST or ASCII ``?<seq>``), optionally a wrong seq, or twice.
 
     Reply k answers the k-th poll seen and carries counts COUNTS_BASE + k; ``asked[k]`` is
     when that poll was seen, so the value's true age is known.
@@ -242,10 +246,8 @@ class Poller:
                 k = len(self.asked)
                 self.asked.append(time.monotonic_ns())
                 counts = COUNTS_BASE + k
-                if self.ascii:
-                    reply = ascii_line(k, counts)
-                else:
-                    reply = sample_frame(((seq or 0) + self.seq_offset) & 0xFF, counts)
+                echo = ((seq or 0) + self.seq_offset) & 0xFF
+                reply = ascii_line(echo, counts) if self.ascii else sample_frame(echo, counts)
                 self._due.append((now + self.delay_s, reply))
                 if self.duplicate:
                     self._due.append((now + self.delay_s, reply))
