@@ -42,7 +42,25 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     "disconnect": ("sensor_fault", "valve_fault"),
     "valve_write_failure": ("valve_fault",),
     "overrun_storm": ("overrun",),
+    # matrix rows a HIL server (or the bus) produces for real; no driver wrapper can fake them
+    # no fresh value arrives: whichever check sees it first -- the value stops changing
+    # (frozen_cycles) or its age passes sensor.stale_after_ms / fault_after_ms
+    "serial_backlog": ("sensor_frozen", "sensor_stale", "sensor_fault"),
+    "late_poll_reply": ("sensor_frozen", "sensor_stale", "sensor_fault"),
+    "can_error_frame": ("sensor_fault", "valve_fault"),
 }
+
+# Matrix-only kinds, each on the one path whose wire can carry it (not --fault kinds):
+# serial_backlog: the board's transmitter stalls 600 ms at a time, then bursts (a value from
+# the burst must not pass for fresh); late_poll_reply: the sensor polls and every reply comes
+# 12 ms late, after the reply timeout (no late reply may pass for the current poll's);
+# can_error_frame: an error frame with id 0x185 saying "error passive" (it must not become
+# node 5's position, and the bus health must trip). SLCAN has no error frames, so that one
+# enters the driver's reception queue as python-can's notifier would hand it over.
+PATH_KINDS = {"serial_backlog": "serial", "late_poll_reply": "serial",
+              "can_error_frame": "can"}
+CASE_SETS = {("serial", "late_poll_reply"): ['sensor.mode="poll"']}
+BUS_FAULTS = {("can", "can_error_frame")}
 
 # NAMUR NE43: a 4-20 mA signal at or below 3.6 mA is a failure (a broken wire reads ~0..2 mA).
 NE43_LOW_MA = 3.6
@@ -263,6 +281,8 @@ SERVER_FAULTS = {
     ("serial", "disconnect"): "exit",
     ("can", "disconnect"): "exit",
     ("serial", "current_out_of_range"): "ne43",
+    ("serial", "serial_backlog"): "backlog",
+    ("serial", "late_poll_reply"): "late_reply",
 }
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
@@ -272,8 +292,19 @@ RUN_S = 2.5
 
 
 def matrix_cases(paths: list[str]) -> list[tuple[str, str]]:
-    return [(path, kind) for path in paths for kind in KINDS
+    return [(path, kind) for path in paths
+            for kind in (*KINDS, *(k for k, p in PATH_KINDS.items() if p == path))
             if (path, kind) not in NOT_APPLICABLE]
+
+
+def _error_frame_into(sensor: Any) -> None:
+    """Hand the CAN sensor's bus an error frame (id 0x185, controller: TX error passive)."""
+    import can
+
+    shared = getattr(sensor, "shared", None)
+    if shared is not None:
+        shared.enqueue(can.Message(arbitration_id=0x185, is_error_frame=True,
+                                   is_extended_id=False, data=bytes([0, 0x20, 0, 0, 0, 0, 0, 0])))
 
 
 def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict[str, Any]:
@@ -290,30 +321,38 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
         # A loaded machine's overruns are not the fault under test: only the timing faults
         # are judged by the overrun policy.
         sets += ["loop.overrun_max_consecutive=1000000", "loop.overrun_max_total=1000000"]
-    cfg = load_config(PATHS[path], sets)
+    cfg = load_config(PATHS[path], sets + CASE_SETS.get((path, kind), []))
     rec = Path(workdir) / f"{path}-{kind}.ehrec"
     received = Path(workdir) / f"{path}-{kind}.received.csv"
     server_fault = SERVER_FAULTS.get((path, kind))
+    bus_fault = (path, kind) in BUS_FAULTS
     # A server fault is armed by SIGUSR1 at the fault's cycle, so detection counts from the
     # moment the server started to misbehave.
-    specs = [FaultSpec(TRIGGER if server_fault else kind, FAULT_AT_S)]
+    specs = [FaultSpec(TRIGGER if server_fault or bus_fault else kind, FAULT_AT_S)]
     holder: dict[str, Any] = {}
 
     def trigger() -> None:
-        os.kill(holder["server"].proc.pid, signal.SIGUSR1)
+        if bus_fault:
+            _error_frame_into(holder["sensor"])
+        else:
+            os.kill(holder["server"].proc.pid, signal.SIGUSR1)
 
     def wrap(sensor: Any, valve: Any) -> tuple[Any, Any]:
+        holder["sensor"] = sensor
         sensor, holder["valve"] = wrapper_for(specs, cfg, trigger)(sensor, valve)
         return sensor, holder["valve"]
 
     server = None
     row: dict[str, Any] = {"path": path, "fault": kind,
-                           "injected_by": "server" if server_fault else "wrapper"}
+                           "injected_by": "server" if server_fault else
+                           ("bus" if bus_fault else "wrapper")}
     try:
         if cfg["hil"]["server"]:
             from ehss_rt.hil.launch import start_server
 
             extra = ["--received", str(received)]
+            for override in CASE_SETS.get((path, kind), []):  # the server reads the file
+                extra += ["--set", override]
             if server_fault:
                 extra += ["--fault", f"{server_fault}@signal"]
             server, cfg = start_server(cfg, extra)
@@ -340,7 +379,8 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
     row["detected_after_cycles"] = None
     row["valve_safe_within_one_cycle"] = False
     row["valve_volts_after_trip"] = None
-    limit = detection_limit_cycles(kind, cfg, bool(server_fault))
+    # the bus fault is in the queue when the trigger's read returns: the next read sees it
+    limit = 2 if bus_fault else detection_limit_cycles(kind, cfg, bool(server_fault))
     row["detection_limit_cycles"] = limit
     if trip and valve is not None:
         row["detected_after_cycles"] = trip["cycle"] - fault_cycle

@@ -97,3 +97,16 @@ def test_the_matrix_fails_a_row_whose_trip_does_not_make_the_valve_safe(tmp_path
     row = run_case("sim", "nan", tmp_path)
     assert row["trip"] == "not_finite"
     assert not row["valve_safe_within_one_cycle"] and not row["pass"]
+
+
+def test_wire_faults_are_matrix_rows_on_their_own_path_only():
+    from ehss_rt.faults import EXPECTED_TRIP, PATH_KINDS, matrix_cases
+
+    assert ("serial", "serial_backlog") in matrix_cases(["serial"])
+    assert ("serial", "late_poll_reply") in matrix_cases(["serial"])
+    assert ("can", "can_error_frame") in matrix_cases(["can"])
+    for path in ("sim", "modbus-tcp"):
+        assert not {k for _, k in matrix_cases([path])} & set(PATH_KINDS)
+    assert set(PATH_KINDS) <= set(EXPECTED_TRIP)
+    with pytest.raises(Exception, match="unknown kind"):  # not a --fault kind
+        parse_faults(["serial_backlog@1"])
