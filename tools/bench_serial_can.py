@@ -12,6 +12,17 @@ SLCAN: ASCII line length x 10 / tty baud; the CAN frame itself at the bus bit ra
 The in-process ``virtual`` CAN cases separate the reception strategy from the slcan
 interface's cost: same driver, a python-can bus with no serial parsing behind it.
 
+The in-process cases measure what the checks added for issue 8 cost, beside the drivers as
+they were before them (``--old-rev``, loaded from git into a private package, same run):
+
+* ``checks-cost-serial`` / ``checks-cost-can``: ``read()`` with one new frame per cycle, old and
+  new drivers interleaved in blocks (so both see the same machine);
+* ``backlog-age``: a 600-frame backlog after a reader stall: the time the first ``read()``
+  takes, and the age it reports beside the value's true age (the peer encodes when each value
+  was taken in the value itself);
+* ``worst-case-blocking``: the longest ``read()`` / ``write_volts()`` of each driver while the
+  peer is silent, trickles bytes, sends half frames or floods, beside the call's budget.
+
     python tools/bench_serial_can.py [--seconds 3] [--priority 80] [--cases a,b,...]
 
 Prints one JSON object. Figures depend on the machine; compare cases on one machine.
@@ -53,7 +64,15 @@ CASES: dict[str, tuple[str, tuple[str, ...]]] = {
                                              "sensor.sync_period_us=1000")),
     "virtual-notifier": ("", ('sensor.rx="notifier"',)),
     "virtual-poll": ("", ('sensor.rx="poll"',)),
+    "checks-cost-serial": ("@", ()),
+    "checks-cost-can": ("@", ()),
+    "backlog-age": ("@", ()),
+    "worst-case-blocking": ("@", ()),
 }
+
+OLD_REV = "10caa92"  # the drivers before issue 8's checks
+LEGACY_MODULES = ("serial_codec", "device_clock", "serial_link", "serial_adc", "can_bus",
+                  "can_position")
 
 
 def pct(values: list[float], q: float) -> float:
@@ -222,12 +241,265 @@ def virtual_case(sets: tuple[str, ...], seconds: float) -> dict[str, Any]:
     return result
 
 
+# -- the old drivers, from git, for the same-run comparison ----------------------------------
+
+
+def legacy_drivers(rev: str) -> dict[str, Any]:
+    """The modules of LEGACY_MODULES at ``rev``, importing each other (not today's)."""
+    import subprocess
+    import sys
+    import types
+
+    pkg = f"_legacy_{rev}"
+    mods: dict[str, Any] = {}
+    package = types.ModuleType(pkg)
+    package.__path__ = []
+    sys.modules[pkg] = package
+    for name in LEGACY_MODULES:
+        src = subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:drivers/{name}.py"],
+                             capture_output=True, text=True, check=True).stdout
+        for other in LEGACY_MODULES:
+            src = src.replace(f"from ehss_rt.drivers import {other}", f"from {pkg} import {other}")
+            src = src.replace(f"from ehss_rt.drivers.{other} import", f"from {pkg}.{other} import")
+        mod = types.ModuleType(f"{pkg}.{name}")
+        mod.__file__ = f"<{rev}:drivers/{name}.py>"
+        sys.modules[mod.__name__] = mod
+        setattr(package, name, mod)
+        exec(compile(src, mod.__file__, "exec"), mod.__dict__)  # noqa: S102 - our own history
+        mods[name] = mod
+    return mods
+
+
+class _Pty:
+    def __init__(self) -> None:
+        import pty
+        import tty
+
+        self.master, self.slave = pty.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+
+    def write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except BlockingIOError:
+            pass
+
+    def drain(self) -> None:
+        try:
+            while os.read(self.master, 65536):
+                pass
+        except (BlockingIOError, OSError):
+            pass
+
+    def close(self) -> None:
+        os.close(self.master)
+        os.close(self.slave)
+
+
+COUNTS_BASE = 500_000  # inside NE43's range at the default calibration
+
+
+def _serial_sensor(cls: Any, path: str, **over: Any) -> Any:
+    opts = _validate(cls.OPTIONS, {"port": path, "open_timeout_s": 0.0, "stale_after_ms": 3.0,
+                                   "fault_after_ms": 20.0, **over}, "sensor")
+    return cls(opts, {})
+
+
+def checks_cost_serial(seconds: float, old: dict[str, Any]) -> dict[str, Any]:
+    """read() with one new frame per cycle: old and new drivers, interleaved blocks."""
+    ptys = {"old": _Pty(), "new": _Pty()}
+    sensors = {"old": _serial_sensor(old["serial_adc"].SerialAdcSensor, ptys["old"].path),
+               "new": _serial_sensor(SerialAdcSensor, ptys["new"].path)}
+    times: dict[str, list[int]] = {"old": [], "new": []}
+    seq = {"old": 0, "new": 0}
+    try:
+        for s in sensors.values():
+            s.open()
+        blocks = max(2, int(seconds / 0.5))
+        for _ in range(blocks):
+            for name in ("old", "new"):
+                sensor, pty = sensors[name], ptys[name]
+                for _ in range(500):
+                    seq[name] += 1
+                    pty.write(codec.encode_sample(seq[name], COUNTS_BASE + seq[name] % 100))
+                    time.sleep(0.0005)
+                    t0 = time.perf_counter_ns()
+                    sensor.read()
+                    times[name].append(time.perf_counter_ns() - t0)
+    finally:
+        for s in sensors.values():
+            s.close()
+        for p in ptys.values():
+            p.close()
+    out: dict[str, Any] = {k: stats_us(v) for k, v in times.items()}
+    out["ratio_p50_new_over_old"] = round(out["new"]["p50"] / out["old"]["p50"], 3)
+    return out
+
+
+def checks_cost_can(seconds: float, old: dict[str, Any]) -> dict[str, Any]:
+    """CAN read() with one PDO per cycle on a virtual bus, old and new, interleaved."""
+    out: dict[str, Any] = {}
+    for rx in ("notifier", "poll"):
+        times: dict[str, list[int]] = {"old": [], "new": []}
+        for _ in range(max(2, int(seconds / 1.0))):
+            for name, cls in (("old", old["can_position"].CanPositionSensor),
+                              ("new", CanPositionSensor)):
+                channel = f"bench-cost-{os.getpid()}-{name}-{rx}"
+                opts = _validate(cls.OPTIONS, {"interface": "virtual", "channel": channel,
+                                               "bitrate": 0, "rx": rx, "nmt_start": False,
+                                               "heartbeat_timeout_ms": 0.0,
+                                               "open_timeout_s": 0.0}, "sensor")
+                node = can.Bus(interface="virtual", channel=channel)
+                try:
+                    with cls(opts, {}) as sensor:
+                        for k in range(500):
+                            node.send(can.Message(arbitration_id=cb.TPDO1 + 1,
+                                                  is_extended_id=False,
+                                                  data=encode_position(k, 4, False, "little")))
+                            time.sleep(0.0005)
+                            t0 = time.perf_counter_ns()
+                            sensor.read()
+                            times[name].append(time.perf_counter_ns() - t0)
+                finally:
+                    node.shutdown()
+        res: dict[str, Any] = {k: stats_us(v) for k, v in times.items()}
+        res["ratio_p50_new_over_old"] = round(res["new"]["p50"] / res["old"]["p50"], 3)
+        out[rx] = res
+    return out
+
+
+def backlog_age(old: dict[str, Any], repeats: int = 5) -> dict[str, Any]:
+    """A 1 kHz stream, the reader stalls 600 ms, then one read(): its time and its honesty."""
+    out: dict[str, Any] = {}
+    for name, cls in (("old", old["serial_adc"].SerialAdcSensor), ("new", SerialAdcSensor)):
+        first_read_us: list[float] = []
+        reported_ms: list[float] = []
+        true_ms: list[float] = []
+        ok = 0
+        for _ in range(repeats):
+            pty = _Pty()
+            sensor = _serial_sensor(cls, pty.path, stream_rate_hz=1000.0)
+            try:
+                sensor.open()
+                taken: list[int] = []
+                k0 = 0
+                # 100 ms live, read each ms
+                for k in range(100):
+                    taken.append(time.monotonic_ns())
+                    pty.write(codec.encode_sample(k, COUNTS_BASE + k))
+                    time.sleep(0.001)
+                    sensor.read()
+                k0 = 100
+                # 600 ms stall of the reader; the board goes on (frames written on its clock)
+                for k in range(k0, k0 + 600):
+                    taken.append(time.monotonic_ns())
+                    pty.write(codec.encode_sample(k, COUNTS_BASE + k))
+                    time.sleep(0.001)
+                t0 = time.perf_counter_ns()
+                sample = sensor.read()
+                first_read_us.append((time.perf_counter_ns() - t0) * 1e-3)
+                now = time.monotonic_ns()
+                cal = sensor.cal
+                counts = cal.counts_for_signal(cal.signal_for_position(sample.position_m))
+                k = counts - COUNTS_BASE
+                if sample.status == OK:
+                    ok += 1
+                if 0 <= k < len(taken):
+                    reported_ms.append((now - sample.stamp_ns) * 1e-6)
+                    true_ms.append((now - taken[k]) * 1e-6)
+            finally:
+                sensor.close()
+                pty.close()
+        out[name] = {"first_read_us_p50": round(pct(first_read_us, 0.5), 1),
+                     "first_read_us_max": round(max(first_read_us), 1),
+                     "first_read_ok": f"{ok}/{repeats}",
+                     "reported_age_ms_p50": round(pct(reported_ms, 0.5), 2),
+                     "true_age_ms_p50": round(pct(true_ms, 0.5), 2)}
+    return out
+
+
+def worst_case_blocking(seconds: float) -> dict[str, Any]:
+    """The longest driver call per hostile peer behaviour, beside the call's own budget."""
+    behaviours = {
+        "silence": lambda k: b"",
+        "trickle": lambda k: codec.encode_sample(k, COUNTS_BASE)[k % 10:k % 10 + 1],
+        "half-frames": lambda k: codec.encode_sample(k, COUNTS_BASE)[:5],
+        "flood": lambda k: codec.encode_sample(k, COUNTS_BASE) * 400,
+    }
+    out: dict[str, Any] = {}
+    per = max(0.2, seconds / 8)
+    for mode, budget_us in (("stream", 0.0), ("poll", 2000.0)):
+        for bname, make in behaviours.items():
+            pty = _Pty()
+            sensor = _serial_sensor(SerialAdcSensor, pty.path, mode=mode,
+                                    poll_wait_us=budget_us, reply_timeout_ms=1.0)
+            from ehss_rt.drivers.serial_dac import SerialDacOutput
+
+            dac = SerialDacOutput(_validate(SerialDacOutput.OPTIONS, {"port": pty.path},
+                                            "valve.serial"), {})
+            worst_r = worst_w = 0
+            try:
+                sensor.open()
+                dac.open()
+                end = time.monotonic() + per
+                k = 0
+                while time.monotonic() < end:
+                    k += 1
+                    pty.drain()
+                    pty.write(make(k))
+                    t0 = time.perf_counter_ns()
+                    sensor.read()
+                    t1 = time.perf_counter_ns()
+                    dac.write_volts(0.0)
+                    t2 = time.perf_counter_ns()
+                    worst_r = max(worst_r, t1 - t0)
+                    worst_w = max(worst_w, t2 - t1)
+                    time.sleep(0.0003)
+            finally:
+                dac.close()
+                sensor.close()
+                pty.close()
+            out[f"serial-{mode}-{bname}"] = {
+                "read_max_us": round(worst_r * 1e-3, 1), "read_budget_us": budget_us,
+                "dac_write_max_us": round(worst_w * 1e-3, 1), "dac_write_budget_us": 0.0}
+    for rx in ("notifier", "poll"):
+        channel = f"bench-flood-{os.getpid()}-{rx}"
+        opts = _validate(CanPositionSensor.OPTIONS,
+                         {"interface": "virtual", "channel": channel, "bitrate": 0, "rx": rx,
+                          "nmt_start": False, "heartbeat_timeout_ms": 0.0,
+                          "open_timeout_s": 0.0}, "sensor")
+        node = can.Bus(interface="virtual", channel=channel)
+        worst = 0
+        try:
+            with CanPositionSensor(opts, {}) as sensor:
+                end = time.monotonic() + per
+                while time.monotonic() < end:
+                    for k in range(300):
+                        node.send(can.Message(arbitration_id=cb.TPDO1 + 1, is_extended_id=False,
+                                              data=encode_position(k, 4, False, "little")))
+                    t0 = time.perf_counter_ns()
+                    sensor.read()
+                    worst = max(worst, time.perf_counter_ns() - t0)
+                    time.sleep(0.001)
+        finally:
+            node.shutdown()
+        out[f"can-{rx}-flood"] = {"read_max_us": round(worst * 1e-3, 1),
+                                  "read_budget_us": opts["rx_budget_us"] if rx == "poll"
+                                  else f"deque of {opts['rx_buffer']} frames"}
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="loop length per case")
     ap.add_argument("--priority", type=int, default=80,
                     help="SCHED_FIFO priority for this process (0 = leave it)")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated case names")
+    ap.add_argument("--old-rev", default=OLD_REV,
+                    help="git revision of the drivers to compare against (checks-cost-*, "
+                         "backlog-age)")
     args = ap.parse_args()
     sched = "not requested"
     if args.priority > 0:
@@ -238,10 +510,23 @@ def main() -> int:
             sched = f"not obtained: {exc}"
     results: dict[str, Any] = {"seconds_per_case": args.seconds, "scheduling": sched,
                                "cpus": os.cpu_count(), "cases": {}}
+    old: dict[str, Any] | None = None
     for name in [c.strip() for c in args.cases.split(",") if c.strip()]:
         config, sets = CASES[name]
         try:
-            if config:
+            if config == "@":
+                if old is None and name != "worst-case-blocking":
+                    old = legacy_drivers(args.old_rev)
+                    results["old_rev"] = args.old_rev
+                if name == "checks-cost-serial":
+                    results["cases"][name] = checks_cost_serial(args.seconds, old)
+                elif name == "checks-cost-can":
+                    results["cases"][name] = checks_cost_can(args.seconds, old)
+                elif name == "backlog-age":
+                    results["cases"][name] = backlog_age(old)
+                else:
+                    results["cases"][name] = worst_case_blocking(args.seconds)
+            elif config:
                 results["cases"][name] = hil_case(config, sets, args.seconds)
             else:
                 results["cases"][name] = virtual_case(sets, args.seconds)
