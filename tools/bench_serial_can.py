@@ -68,6 +68,7 @@ CASES: dict[str, tuple[str, tuple[str, ...]]] = {
     "checks-cost-can": ("@", ()),
     "backlog-age": ("@", ()),
     "worst-case-blocking": ("@", ()),
+    "canopen-master": ("@", ()),
 }
 
 OLD_REV = "10caa92"  # the drivers before issue 8's checks
@@ -439,7 +440,9 @@ def worst_case_blocking(seconds: float) -> dict[str, Any]:
 
             dac = SerialDacOutput(_validate(SerialDacOutput.OPTIONS, {"port": pty.path},
                                             "valve.serial"), {})
-            worst_r = worst_w = 0
+            worst_r = worst_w = cpu_r = cpu_w = 0
+            reads: list[int] = []
+            cpu = time.thread_time_ns
             try:
                 sensor.open()
                 dac.open()
@@ -449,21 +452,31 @@ def worst_case_blocking(seconds: float) -> dict[str, Any]:
                     k += 1
                     pty.drain()
                     pty.write(make(k))
+                    c0 = cpu()
                     t0 = time.perf_counter_ns()
                     sensor.read()
                     t1 = time.perf_counter_ns()
+                    c1 = cpu()
                     dac.write_volts(0.0)
                     t2 = time.perf_counter_ns()
+                    c2 = cpu()
+                    reads.append(t1 - t0)
                     worst_r = max(worst_r, t1 - t0)
                     worst_w = max(worst_w, t2 - t1)
+                    cpu_r = max(cpu_r, c1 - c0)
+                    cpu_w = max(cpu_w, c2 - c1)
                     time.sleep(0.0003)
             finally:
                 dac.close()
                 sensor.close()
                 pty.close()
+            # wall time includes the preemptions of a shared machine; CPU time is the call's own
             out[f"serial-{mode}-{bname}"] = {
-                "read_max_us": round(worst_r * 1e-3, 1), "read_budget_us": budget_us,
-                "dac_write_max_us": round(worst_w * 1e-3, 1), "dac_write_budget_us": 0.0}
+                "read_budget_us": budget_us, "read_p99_us": round(pct(reads, 0.99) * 1e-3, 1),
+                "read_max_us": round(worst_r * 1e-3, 1),
+                "read_max_cpu_us": round(cpu_r * 1e-3, 1),
+                "dac_write_budget_us": 0.0, "dac_write_max_us": round(worst_w * 1e-3, 1),
+                "dac_write_max_cpu_us": round(cpu_w * 1e-3, 1)}
     for rx in ("notifier", "poll"):
         channel = f"bench-flood-{os.getpid()}-{rx}"
         opts = _validate(CanPositionSensor.OPTIONS,
@@ -471,7 +484,7 @@ def worst_case_blocking(seconds: float) -> dict[str, Any]:
                           "nmt_start": False, "heartbeat_timeout_ms": 0.0,
                           "open_timeout_s": 0.0}, "sensor")
         node = can.Bus(interface="virtual", channel=channel)
-        worst = 0
+        worst = worst_cpu = 0
         try:
             with CanPositionSensor(opts, {}) as sensor:
                 end = time.monotonic() + per
@@ -479,16 +492,68 @@ def worst_case_blocking(seconds: float) -> dict[str, Any]:
                     for k in range(300):
                         node.send(can.Message(arbitration_id=cb.TPDO1 + 1, is_extended_id=False,
                                               data=encode_position(k, 4, False, "little")))
+                    c0 = time.thread_time_ns()
                     t0 = time.perf_counter_ns()
                     sensor.read()
                     worst = max(worst, time.perf_counter_ns() - t0)
+                    worst_cpu = max(worst_cpu, time.thread_time_ns() - c0)
                     time.sleep(0.001)
         finally:
             node.shutdown()
         out[f"can-{rx}-flood"] = {"read_max_us": round(worst * 1e-3, 1),
+                                  "read_max_cpu_us": round(worst_cpu * 1e-3, 1),
                                   "read_budget_us": opts["rx_budget_us"] if rx == "poll"
                                   else f"deque of {opts['rx_buffer']} frames"}
     return out
+
+
+def canopen_master(n: int = 20000) -> dict[str, Any]:
+    """python-canopen as the master, beside this project's: per-frame dispatch cost, and what
+    each takes for node 1's TPDO among error, extended and remote frames with its id."""
+    import canopen
+
+    data = encode_position(1234, 4, False, "little")
+    msg = can.Message(arbitration_id=0x181, is_extended_id=False, data=data)
+    # canopen: its MessageListener + Network.notify -> the TPDO subscription (what a
+    # canopen TPDO object's callback hangs off)
+    net = canopen.Network()
+    got: list[int] = []
+    net.subscribe(0x181, lambda can_id, d, ts: got.append(1))
+    listener = canopen.network.MessageListener(net)
+    t0 = time.perf_counter_ns()
+    for _ in range(n):
+        listener.on_message_received(msg)
+    canopen_ns = (time.perf_counter_ns() - t0) / n
+    # this project: the notifier side (classify, stamp, enqueue) + the cycle side (dispatch)
+    opts = _validate(CanPositionSensor.OPTIONS,
+                     {"interface": "virtual", "channel": f"bench-co-{os.getpid()}", "bitrate": 0,
+                      "rx": "notifier", "nmt_start": False, "heartbeat_timeout_ms": 0.0,
+                      "open_timeout_s": 0.0, "rx_buffer": n + 10}, "sensor")
+    with CanPositionSensor(opts, {}) as sensor:
+        shared = sensor.shared
+        assert shared is not None
+        t0 = time.perf_counter_ns()
+        for _ in range(n):
+            shared.enqueue(msg)
+        shared.service()
+        ours_ns = (time.perf_counter_ns() - t0) / n
+        odd = {"error": can.Message(arbitration_id=0x181, is_error_frame=True, data=bytes(8)),
+               "extended": can.Message(arbitration_id=0x181, is_extended_id=True, data=data),
+               "remote": can.Message(arbitration_id=0x181, is_extended_id=False,
+                                     is_remote_frame=True, dlc=4)}
+        taken: dict[str, dict[str, bool]] = {}
+        for name, m in odd.items():
+            got.clear()
+            listener.on_message_received(m)
+            before = sensor.pdos
+            shared.enqueue(m)
+            shared.service()
+            taken[name] = {"canopen_takes_it_as_the_tpdo": bool(got),
+                           "this_driver_takes_it": sensor.pdos != before}
+    return {"frames": n, "dispatch_us_per_frame": {"canopen": round(canopen_ns * 1e-3, 2),
+                                                   "this_driver": round(ours_ns * 1e-3, 2)},
+            "odd_frames_with_id_0x181": taken,
+            "canopen_version": canopen.__version__}
 
 
 def main() -> int:
@@ -515,7 +580,8 @@ def main() -> int:
         config, sets = CASES[name]
         try:
             if config == "@":
-                if old is None and name != "worst-case-blocking":
+                if old is None and name in ("checks-cost-serial", "checks-cost-can",
+                                            "backlog-age"):
                     old = legacy_drivers(args.old_rev)
                     results["old_rev"] = args.old_rev
                 if name == "checks-cost-serial":
@@ -524,6 +590,8 @@ def main() -> int:
                     results["cases"][name] = checks_cost_can(args.seconds, old)
                 elif name == "backlog-age":
                     results["cases"][name] = backlog_age(old)
+                elif name == "canopen-master":
+                    results["cases"][name] = canopen_master()
                 else:
                     results["cases"][name] = worst_case_blocking(args.seconds)
             elif config:
