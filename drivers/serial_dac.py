@@ -10,7 +10,12 @@ the board outputs ``watchdog_volts`` with the enable off -- the valve centres ev
 process is gone, which no code on this side can guarantee.
 
 With ``status_reply`` the board answers each DAC frame with a STATUS frame (valve fault input,
-spool monitor counts); without it ``read_fault`` / ``read_monitor_volts`` return None.
+spool monitor counts) carrying that DAC frame's sequence number; without it ``read_fault`` /
+``read_monitor_volts`` return None. A STATUS is taken only if it answers a DAC frame this
+driver sent since open and is newer than the last one taken (forward distance 1..127, as the
+ADC's window rule); its age counts from the DAC frame it answers, so an old reply is never
+fresh. Anything else is counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot
+tell a reply more than 255 DAC frames late from a current one.)
 """
 
 from __future__ import annotations
@@ -71,6 +76,8 @@ class SerialDacOutput:
         self.status_stamp_ns = 0
         self.writes = 0
         self.statuses = 0
+        self.foreign_statuses = 0
+        self._sent_ns = [0] * 256  # when the DAC frame with each sequence number went out
 
     def counts_for(self, volts: float) -> int:
         counts = round(volts * self.fs_counts / self.fs_v)
@@ -111,6 +118,13 @@ class SerialDacOutput:
             pass
 
     def _on_status(self, seq: int, flags: int, monitor: int, stamp_ns: int) -> None:
+        sent = self._sent_ns[seq]
+        if not sent or (self.seq - seq) & 0xFF >= 128 or (
+                self.status_seq >= 0 and not 0 < (seq - self.status_seq) & 0xFF < 128):
+            # answers no frame we sent, or one older than the status we already hold
+            self.foreign_statuses += 1
+            return
+        stamp_ns = sent  # the board read its inputs after this DAC frame reached it
         self.status_seq = seq
         self.status_flags = flags
         self.monitor_counts = monitor
@@ -135,6 +149,7 @@ class SerialDacOutput:
         crc = codec.crc16_modbus(frame, b, b + 5)
         frame[b + 5] = crc & 0xFF
         frame[b + 6] = crc >> 8
+        self._sent_ns[self.seq] = time.monotonic_ns()
         if not link.write(frame):
             self.fault = link.error or "DAC frame not sent: output queue full"
             return False

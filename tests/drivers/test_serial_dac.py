@@ -111,14 +111,18 @@ def test_status_reply_gives_fault_and_monitor(port: tuple[int, str]) -> None:
     dac.open()
     try:
         assert dac.read_fault() is None and dac.fault is not None  # no status yet
-        os.write(master, codec.encode_status(1, codec.STATUS_ENABLED, 16384))
+        # each STATUS answers the DAC frame just sent: it carries that frame's seq
+        assert dac.write_volts(0.0)
+        os.write(master, codec.encode_status(dac.seq, codec.STATUS_ENABLED, 16384))
         time.sleep(0.005)
         assert dac.read_fault() is False
         assert dac.read_monitor_volts() == pytest.approx(5.0, abs=1e-3)
-        os.write(master, codec.encode_status(2, codec.STATUS_FAULT, 0))
+        assert dac.write_volts(0.0)
+        os.write(master, codec.encode_status(dac.seq, codec.STATUS_FAULT, 0))
         time.sleep(0.005)
         assert dac.read_fault() is True
-        os.write(master, codec.encode_status(3, codec.STATUS_WATCHDOG, 0))
+        assert dac.write_volts(0.0)
+        os.write(master, codec.encode_status(dac.seq, codec.STATUS_WATCHDOG, 0))
         time.sleep(0.005)
         assert dac.read_fault() is True and "watchdog" in (dac.fault or "")
     finally:
@@ -130,11 +134,43 @@ def test_status_stale_is_unreadable(port: tuple[int, str]) -> None:
     dac = SerialDacOutput(options(path, status_timeout_ms=5.0), {})
     dac.open()
     try:
-        os.write(master, codec.encode_status(1, 0, 0))
+        assert dac.write_volts(0.0)
+        os.write(master, codec.encode_status(dac.seq, 0, 0))
         time.sleep(0.002)
         assert dac.read_fault() is False
         time.sleep(0.02)
         assert dac.read_fault() is None and "no DAC status" in (dac.fault or "")
+    finally:
+        dac.close()
+
+
+def test_status_must_answer_a_frame_sent_and_be_newer(port: tuple[int, str]) -> None:
+    """Hand-built STATUS frames (independent encoding: sync, type 4, seq, flags, int16, CRC)."""
+    from peers.serial_peer import crc16_modbus
+
+    def status(seq: int, flags: int) -> bytes:
+        body = bytes((0x04, seq, flags)) + (0).to_bytes(2, "little", signed=True)
+        return b"\xa5\x5a" + body + crc16_modbus(body).to_bytes(2, "little")
+
+    master, path = port
+    dac = SerialDacOutput(options(path, status_timeout_ms=1000.0), {})
+    dac.open()
+    try:
+        os.write(master, status(7, 0))  # answers nothing this driver sent
+        time.sleep(0.003)
+        assert dac.read_fault() is None and dac.foreign_statuses == 1
+        for _ in range(3):
+            assert dac.write_volts(0.0)
+        newest = dac.seq
+        os.write(master, status(newest, 0))
+        time.sleep(0.003)
+        assert dac.read_fault() is False
+        os.write(master, status(newest - 1, 0x02))  # an older reply, late: not taken
+        time.sleep(0.003)
+        assert dac.read_fault() is False and dac.foreign_statuses == 2
+        os.write(master, status(newest, 0x02))  # a duplicate of the one held: not taken
+        time.sleep(0.003)
+        assert dac.read_fault() is False and dac.foreign_statuses == 3
     finally:
         dac.close()
 
@@ -181,8 +217,10 @@ def test_shares_the_port_with_the_adc(port: tuple[int, str]) -> None:
         dac.open()
         try:
             assert adc.link is dac.link and adc.link is not None and adc.link.users == 2
+            assert dac.write_volts(0.0)
+            frames(master)  # the board read it
             os.write(master, codec.encode_sample(1, 1_200_000)
-                     + codec.encode_status(1, codec.STATUS_ENABLED, 3277)
+                     + codec.encode_status(dac.seq, codec.STATUS_ENABLED, 3277)
                      + codec.encode_sample(2, 1_200_000))
             time.sleep(0.005)
             assert adc.read().status == 0
