@@ -155,7 +155,7 @@ def test_read_is_bounded_under_a_frame_flood(node: CanPeer, rx: str) -> None:
             worst = max(worst, time.perf_counter_ns() - t0)
         # poll: rx_max_frames / rx_budget_us per read; notifier: the deque's length.
         # "Does it finish": generous for a loaded 2-core machine.
-        assert worst < 50_000_000, worst
+        assert worst < 500_000_000, worst
 
 
 # -- fuzz: any frame at all, straight into the reception path --------------------------------

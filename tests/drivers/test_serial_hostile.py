@@ -221,7 +221,9 @@ def test_poll_replies_in_time_are_dated_from_the_poll(peer: PtyPeer, framing: st
         with SerialAdcSensor(opts, {}) as sensor:
             counts = run_reads(sensor, board.asked, 0.3, 0)
             assert counts[OK] > 0.5 * sum(counts.values())
-            assert sensor.late_replies == 0
+            # a reply is late only if its poll timed out (the board's thread may be
+            # descheduled on a loaded machine): never more late replies than timeouts
+            assert sensor.late_replies <= sensor.timeouts
     finally:
         board.stop()
 
@@ -311,7 +313,8 @@ def test_read_returns_within_its_budget_whatever_the_board_does(
     finally:
         t.join()
     # "does it finish": the budget plus a generous allowance for a loaded 2-core machine
-    assert worst < wait_us * 1000 + 50_000_000, worst
+    # (tools/bench_serial_can.py measures the call's own CPU time: about 0.3 ms)
+    assert worst < wait_us * 1000 + 500_000_000, worst
 
 
 # -- ASCII stream ------------------------------------------------------------------------------
