@@ -305,13 +305,17 @@ def test_read_returns_within_its_budget_whatever_the_board_does(
     try:
         opts = options(peer.path, mode=mode, poll_wait_us=wait_us, reply_timeout_ms=1.0)
         with SerialAdcSensor(opts, {}) as sensor:
-            worst = 0
+            worst = worst_cpu = 0
             while time.monotonic() < stop_at:
+                c0 = time.thread_time_ns()
                 t0 = time.perf_counter_ns()
                 sensor.read()
                 worst = max(worst, time.perf_counter_ns() - t0)
+                worst_cpu = max(worst_cpu, time.thread_time_ns() - c0)
     finally:
         t.join()
+    # the call's own work, which preemption does not inflate: bounded (measured ~0.3 ms)
+    assert worst_cpu < 20_000_000, worst_cpu
     # "does it finish": the budget plus a generous allowance for a loaded 2-core machine
     # (tools/bench_serial_can.py measures the call's own CPU time: about 0.3 ms)
     assert worst < wait_us * 1000 + 500_000_000, worst
