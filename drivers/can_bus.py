@@ -236,6 +236,8 @@ class SharedBus:
         self.error: str | None = None  # reception failed for good (adapter gone)
         self.send_error: str | None = None  # the last send that failed (None after a success)
         self.last_service_ns = 0
+        self._drained_ns = 0  # poll: when service() last started and then found the bus empty
+        self.rx_after_ns = 0  # the previous such time, for the frames of this call (0: unknown)
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._messages: dict[int, can.Message] = {}
         self.rx_frames = 0
@@ -336,6 +338,9 @@ class SharedBus:
         self.last_service_ns = start
         handlers = self.handlers
         n = 0
+        # poll: a frame seen now reached the interface after the last call that found it
+        # empty; the handlers date their values no earlier than that (device_clock.py)
+        self.rx_after_ns = self._drained_ns
         q = self.rx_queue
         while q:  # bounded by the deque's length (the notifier, or enqueue())
             can_id, data, stamp = q.popleft()
@@ -366,6 +371,7 @@ class SharedBus:
                 # None is not proof of an empty queue
                 empty += 1
                 if empty >= 2:
+                    self._drained_ns = start
                     break
                 continue
             empty = 0

@@ -105,6 +105,7 @@ class CanPositionSensor(Driver):
         period_ns = self.sync_ns if options["transmission"] == "sync" and self.sync_ns else \
             int(options["event_timer_ms"] * 1e6)
         self.clock = DeviceClock(period_ns, self.fault_ns)
+        self.send_slack_ns = min(period_ns, 5_000_000)
         self.shared: can_bus.SharedBus | None = None
         self.sample = PositionSample()
         self._r_restart = "SYNC restarted, waiting for its PDO"
@@ -190,7 +191,11 @@ class CanPositionSensor(Driver):
         self.pdos += 1
         sample = self.sample
         sample.position_m = self.unpack_from(data, self.offset)[0] * self.scale + self.offset_m
-        sample.stamp_ns = self.clock.stamp(stamp_ns, 1)
+        # rx = "poll": no value seen now can be older than the previous empty poll allows
+        # (one period of slack for the node's own send latency); a notifier gives no bound
+        after = self.shared.rx_after_ns if self.shared is not None else 0
+        sample.stamp_ns = self.clock.stamp(stamp_ns, 1, 0,
+                                           after - self.send_slack_ns if after else 0)
 
     # -- the cycle ------------------------------------------------------------------------------
 

@@ -12,9 +12,8 @@ process is gone, which no code on this side can guarantee.
 With ``status_reply`` the board answers each DAC frame with a STATUS frame (valve fault input,
 spool monitor counts) carrying that DAC frame's sequence number; without it ``read_fault`` /
 ``read_monitor_volts`` return None. A STATUS is taken only if it answers a DAC frame this
-driver sent since open and is newer than the last one taken (forward distance 1..127, as the
-ADC's window rule); its age counts from the DAC frame it answers, so an old reply is never
-fresh. Anything else is counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot
+driver sent since open, and that frame went out after the one the held status answers; its
+age counts from the DAC frame it answers, so an old reply is never fresh. Anything else is counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot
 tell a reply more than 255 DAC frames late from a current one.)
 """
 
@@ -119,9 +118,9 @@ class SerialDacOutput:
 
     def _on_status(self, seq: int, flags: int, monitor: int, stamp_ns: int) -> None:
         sent = self._sent_ns[seq]
-        if not sent or (self.seq - seq) & 0xFF >= 128 or (
-                self.status_seq >= 0 and not 0 < (seq - self.status_seq) & 0xFF < 128):
-            # answers no frame we sent, or one older than the status we already hold
+        if not sent or sent <= self.status_stamp_ns:
+            # answers no frame we sent, or one sent no later than the one the status we hold
+            # answers: a late or repeated reply
             self.foreign_statuses += 1
             return
         stamp_ns = sent  # the board read its inputs after this DAC frame reached it
