@@ -46,8 +46,10 @@ class DeviceClock:
         if last and periods > 0:
             period = self.period_ns
             predicted = last + periods * period
+            stepped = False
             if earliest_ns:
                 if predicted < earliest_ns:
+                    stepped = True
                     if wrap:
                         # the counter wrapped an unknown number of times: the fewest turns
                         # reaching the earliest possible time give the oldest consistent stamp
@@ -66,9 +68,17 @@ class DeviceClock:
                     stamp = predicted + ((seen_ns - predicted) >> 6)
                 else:
                     stamp = seen_ns  # lost track (no lower bound): start over at the sighting
-            elif earliest_ns and predicted - seen_ns > period:
-                stamp = earliest_ns  # no consistent time between the bounds: the oldest
+            elif stepped:
+                # no time between the bounds fits the counter: the oldest the bounds allow
+                # (later than the previous stamp, since the fewest turns fell short of it)
+                stamp = earliest_ns
+            elif earliest_ns > last:
+                stamp = earliest_ns  # the counter says later than seen: the oldest allowed
             else:
-                stamp = seen_ns  # a device clock a little fast: never later than seen
+                # the counter says later than seen and the previous stamp is past the bound
+                # (that value was held upstream, or the device clock runs a little fast):
+                # one period after the previous stamp, never later than seen -- monotonic, so
+                # the speed taken over stamps stays sane
+                stamp = min(seen_ns, last + period)
         self.last_ns = stamp
         return stamp

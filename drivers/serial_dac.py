@@ -13,8 +13,9 @@ With ``status_reply`` the board answers each DAC frame with a STATUS frame (valv
 spool monitor counts) carrying that DAC frame's sequence number; without it ``read_fault`` /
 ``read_monitor_volts`` return None. A STATUS is taken only if it answers a DAC frame this
 driver sent since open, and that frame went out after the one the held status answers; its
-age counts from the DAC frame it answers, so an old reply is never fresh. Anything else is counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot
-tell a reply more than 255 DAC frames late from a current one.)
+age counts from the DAC frame it answers, so an old reply is never fresh. Anything else is
+counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot tell a reply more than
+255 DAC frames late from a current one.)
 """
 
 from __future__ import annotations

@@ -23,8 +23,11 @@ NODE = 5
 
 
 def options(channel: str, **over: Any) -> dict[str, Any]:
+    # Wide age limits unless a test is about age: a PDO is stamped when it was sent, and a
+    # notifier thread on a loaded machine may hand it over tens of milliseconds later.
     base = {"interface": "virtual", "channel": channel, "bitrate": 0, "node_id": NODE,
-            "open_timeout_s": 0.0, "heartbeat_timeout_ms": 0.0, "rx": "poll"}
+            "open_timeout_s": 0.0, "heartbeat_timeout_ms": 0.0, "rx": "poll",
+            "stale_after_ms": 200.0, "fault_after_ms": 1000.0}
     return _validate(CanPositionSensor.OPTIONS, {**base, **over}, "sensor")
 
 
@@ -318,7 +321,7 @@ def test_sync_after_a_pause_is_stale_not_fault(node: CanPeer) -> None:
     """No read() for a while means no SYNC went out: STALE until the next PDO, not FAULT."""
     node.on_sync = lambda: node.send(co.TPDO1 + NODE, co.position_payload(7, 4, False, "little"))
     opts = options(node.channel, transmission="sync", sync_period_us=1000.0,
-                   fault_after_ms=20.0)
+                   stale_after_ms=3.0, fault_after_ms=20.0)
     with CanPositionSensor(opts, {}) as sensor:
         assert settle(sensor, lambda s: s.status == OK).status == OK
         time.sleep(0.05)  # longer than fault_after_ms
@@ -366,3 +369,22 @@ def test_device_clock_counter_wrap() -> None:
     # 300 periods later the 8-bit counter says 44: the elapsed time says one more turn
     stamp = clock.stamp(10**9 + 300_200_000, 44, 256)
     assert stamp == pytest.approx(10**9 + 300_000_000 + 200_000 / 64, abs=2)
+
+
+@given(steps=st.lists(st.tuples(st.integers(0, 5_000_000), st.integers(1, 300),
+                                st.integers(0, 3_000_000)), min_size=1, max_size=60),
+       wrap=st.sampled_from([0, 256]))
+def test_device_clock_with_a_drain_bound_stays_within_it_and_monotonic(
+        steps: list[tuple[int, int, int]], wrap: int) -> None:
+    """With the earliest time a value can have been taken (the previous drain), a stamp is
+    never before it, never after the sighting, and never before the previous stamp."""
+    clock = DeviceClock(1_000_000, 50_000_000)
+    seen = 10**9
+    last = 0
+    for dt, periods, before in steps:
+        seen += dt + 1
+        earliest = seen - before
+        stamp = clock.stamp(seen, periods, wrap, earliest)
+        assert earliest <= stamp <= seen
+        assert stamp > last
+        last = stamp

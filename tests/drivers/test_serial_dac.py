@@ -131,14 +131,15 @@ def test_status_reply_gives_fault_and_monitor(port: tuple[int, str]) -> None:
 
 def test_status_stale_is_unreadable(port: tuple[int, str]) -> None:
     master, path = port
-    dac = SerialDacOutput(options(path, status_timeout_ms=5.0), {})
+    # a STATUS's age counts from the DAC frame it answers
+    dac = SerialDacOutput(options(path, status_timeout_ms=50.0), {})
     dac.open()
     try:
         assert dac.write_volts(0.0)
         os.write(master, codec.encode_status(dac.seq, 0, 0))
         time.sleep(0.002)
         assert dac.read_fault() is False
-        time.sleep(0.02)
+        time.sleep(0.1)
         assert dac.read_fault() is None and "no DAC status" in (dac.fault or "")
     finally:
         dac.close()
