@@ -72,13 +72,11 @@ class DeviceClock:
                 # no time between the bounds fits the counter: the oldest the bounds allow
                 # (later than the previous stamp, since the fewest turns fell short of it)
                 stamp = earliest_ns
-            elif earliest_ns > last:
-                stamp = earliest_ns  # the counter says later than seen: the oldest allowed
             else:
-                # the counter says later than seen and the previous stamp is past the bound
-                # (that value was held upstream, or the device clock runs a little fast):
-                # one period after the previous stamp, never later than seen -- monotonic, so
-                # the speed taken over stamps stays sane
-                stamp = min(seen_ns, last + period)
+                # the counter says later than seen: the device clock runs a little fast, or
+                # the previous value was held upstream and dated too late. At least one
+                # period after the previous stamp (the speed taken over stamps stays sane:
+                # no two values microseconds apart), within the bounds, never after seen.
+                stamp = min(seen_ns, max(earliest_ns, last + period))
         self.last_ns = stamp
         return stamp

@@ -14,6 +14,7 @@ module exists to avoid.
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import threading
@@ -163,7 +164,11 @@ class SerialLink:
         except BlockingIOError:
             return 0
         except OSError as exc:
-            self._fail(f"port read failed: {exc.strerror or exc}")
+            if exc.errno in (errno.EIO, errno.ENXIO, errno.ENODEV):
+                # the device went away under the read (USB unplugged, pty master closed)
+                self._fail(f"port disconnected ({exc.strerror})")
+            else:
+                self._fail(f"port read failed: {exc.strerror or exc}")
             return -1
 
     def service(self) -> int:

@@ -488,15 +488,17 @@ def test_poll_after_a_pause_is_stale_not_fault(port: tuple[int, str]) -> None:
     """Nobody polled during a pause (start-up between open and the loop): the old reply is
     STALE until the next one, not a device fault."""
     master, path = port
-    with SerialAdcSensor(options(path, mode="poll", stale_after_ms=10.0, fault_after_ms=20.0,
-                                 reply_timeout_ms=15.0), {}) as sensor:
+    # the value is dated when its poll went out: some 5 ms old when read here (more on a
+    # loaded machine), so the limits leave room for that; the pause is longer than all
+    with SerialAdcSensor(options(path, mode="poll", stale_after_ms=40.0, fault_after_ms=80.0,
+                                 reply_timeout_ms=30.0), {}) as sensor:
         sensor.read()
         time.sleep(0.003)
         _, seq, _ = codec.decode_frame(drain(master))
         os.write(master, codec.encode_sample(seq, 1_200_000))
         time.sleep(0.002)
         assert sensor.read().status == OK
-        time.sleep(0.05)  # the pause: longer than fault_after_ms
+        time.sleep(0.15)  # the pause: longer than fault_after_ms
         sample = sensor.read()
         assert sample.status == STALE and "restarted" in sample.reason
         time.sleep(0.003)
@@ -532,8 +534,11 @@ def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
         os.write(master, b"".join(codec.encode_sample(s, 1_200_000 + s) for s in (2, 3, 31)))
         time.sleep(0.002)
         sample = sensor.read()
+        seen_bound = time.monotonic_ns()
         assert sample.status == OK, sample.reason
-        assert sample.stamp_ns - first == pytest.approx(30e6, rel=0.05)  # 30 periods
+        # 30 periods by the counter, each of the three stamps pulled toward its sighting by
+        # 1/64 of the way at most (drivers/device_clock.py)
+        assert 30e6 <= sample.stamp_ns - first <= 30e6 + 3 * (seen_bound - first) / 64
         # one period, pulled toward the sighting (some 32 ms later) by 1/64 of the way
         assert 1_000_000 <= stamps[1] - stamps[0] <= 1_000_000 + 40_000_000 // 64
         assert sensor.seq_gaps == 27
