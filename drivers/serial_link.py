@@ -51,6 +51,8 @@ class SerialLink:
     # At most this many reads per call (up to 256 KiB): more means the input comes faster
     # than it can be read, and the call must still end (a total deadline on every read()).
     MAX_DRAIN_READS = 64
+    # A read returning this much may have emptied a full line-discipline buffer: read again.
+    REFILL_BYTES = 2048
 
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
@@ -176,7 +178,8 @@ class SerialLink:
 
         Reads until the port is empty, not one buffer's worth: after a stall the bytes at the
         front of the queue are the oldest, and a value parsed from them would be taken for the
-        newest. Only the last ``BACKLOG_KEEP`` bytes are parsed ("newest frame wins"). The
+        newest (a read short of ``REFILL_BYTES`` already found the port's buffer not full).
+        Only the last ``BACKLOG_KEEP`` bytes are parsed ("newest frame wins"). The
         number of frames seen is returned; ``rx_after_ns`` is then when the previous call
         found the port empty, the earliest time any frame seen now can have been completed.
         """
@@ -199,10 +202,11 @@ class SerialLink:
             self.rx_after_ns = self._drained_ns
             self._drained_ns = start
             return 0
-        # Read again until the port says empty: a tty hands over at most ~4 KiB per read and
-        # refills from the kernel's queue behind it, so one short read is no proof of an empty
-        # port. The common case costs one more (empty) read, into a second buffer.
-        m = self._read_into(self._probe_view)
+        # Read again until the port says empty: a tty hands over at most its line
+        # discipline's buffer (4 KiB on Linux) per read and refills it from the kernel's queue
+        # behind, so a large read is no proof of an empty port. A read well short of that
+        # buffer found it not full: nothing was queued behind it (the common cycle: one read).
+        m = self._read_into(self._probe_view) if n >= self.REFILL_BYTES else 0
         if m < 0:
             return 0
         keep = self.BACKLOG_KEEP
