@@ -21,6 +21,9 @@ from ehss_rt.schema import ConfigError, Key
 
 DEFAULT_CONFIG = "bench-sim.toml"
 
+# Sensors whose samples carry the load velocity (only the simulated plant knows it).
+VELOCITY_SENSORS = ("sim",)
+
 
 Schema = dict[str, "Key | Schema"]
 
@@ -51,6 +54,11 @@ PLANT = {
                  choices=("full", "interval")),
     "front_end": Key(str, "amplifier", "amplifier: DHZO current loop; coil: Eq. 8 (paper)",
                      choices=("amplifier", "coil")),
+    "force": Key(str, "two_solenoid", "solenoid force: two_solenoid, sign(i) i^2 (a 4/3 "
+                 "valve); paper: i^2 as Eq. 9 (one way)", choices=("two_solenoid", "paper")),
+    "pressure_dynamics": Key(str, "chambers", "full model: chambers, Eq. 13/14 per chamber; "
+                             "paper: Eq. 17/22d as printed (two sign slips)",
+                             choices=("chambers", "paper")),
     "parameters": Key(str, "plant-paper.toml", "physical parameters file"),
     "substeps": Key(int, 4, "RK4 substeps per control period", min=1, max=1000),
     "initial_position_m": Key(float, 0.05, "load position at start", "m", min=0.0, max=0.3),
@@ -82,11 +90,13 @@ REFERENCE = {
 }
 
 SAFETY = {
-    "u_max_v": _pos("command clamp", 10.0, "V", max=10.0),
+    "u_max_v": _pos("command clamp; the run uses the smaller of this and valve.limit_v, for "
+                    "the supervisor and the law's anti-windup", 10.0, "V", max=10.0),
     "position_min_m": Key(float, 0.005, "soft limit, low", "m", min=0.0, max=0.3),
     "position_max_m": Key(float, 0.295, "soft limit, high", "m", min=0.0, max=0.3),
     "velocity_max_mps": Key(float, 0.5, "load speed limit (0 = off)", "m/s", min=0.0),
-    "slew_v_per_s": Key(float, 0.0, "command slew limit (0 = off)", "V/s", min=0.0),
+    "slew_v_per_s": Key(float, 0.0, "command slew limit (0 = off); the run uses the tighter "
+                        "of this and valve.slew_v_per_s", "V/s", min=0.0),
     "stale_cycles": Key(int, 5, "cycles without a new sample that trip", min=1),
     "frozen_cycles": Key(int, 0, "cycles of an unchanged value that trip (0 = off)", min=0),
     "startup_healthy_cycles": Key(int, 10, "healthy samples needed before enable", min=1),
@@ -214,7 +224,11 @@ def _validate(schema: Schema, given: Mapping[str, Any], where: str) -> dict[str,
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
-    """``section.key=value`` -> (["section", "key"], value); the value is read as TOML."""
+    """``section.key=value`` -> (["section", "key"], value); the value is read as TOML.
+
+    A word TOML does not read is the string itself (``controller.kind=sta``); one it reads as
+    another type (``true``, ``1``) is turned back into its text for a string-typed key by
+    :func:`load_config`, which knows the schema."""
     if "=" not in text:
         raise ConfigError(f"--set {text!r}: expected section.key=value")
     dotted, raw = text.split("=", 1)
@@ -264,13 +278,32 @@ def load_config(name: str | Path | None = None, overrides: Iterable[str] = ()) -
     """
     path = resolve_path(name)
     raw = read_toml(path)
+    texts: list[tuple[list[str], str]] = []
     for text in overrides:
         parts, value = parse_override(text)
         _apply(raw, parts, value)
+        if not isinstance(value, str):
+            texts.append((parts, text.split("=", 1)[1].strip()))
+    if texts:  # a bare word for a string-typed key is that word: ntsm.velocity=true
+        schema = _schema_for(raw)
+        for parts, word in texts:
+            key = _key_at(schema, parts)
+            if key is not None and key.type is str:
+                _apply(raw, parts, word)
     return validate(raw, source=path)
 
 
-def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, Any]:
+def _key_at(schema: Schema, parts: list[str]) -> Key | None:
+    node: Any = schema
+    for part in parts:
+        if not isinstance(node, Mapping) or part not in node:
+            return None
+        node = node[part]
+    return node if isinstance(node, Key) else None
+
+
+def _schema_for(raw: Mapping[str, Any]) -> Schema:
+    """The schema of a run: the base sections plus the named drivers' own options."""
     schema = base_schema()
     for role in ("sensor", "valve"):
         section = raw.get(role, {})
@@ -278,7 +311,11 @@ def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, An
             raise ConfigError(f"{role}: expected a table")
         name = DRIVER["driver"].check(f"{role}.driver", section.get("driver", "sim"))
         schema[role] = _driver_schema(role, name)
-    cfg = _validate(schema, raw, "")
+    return schema
+
+
+def validate(raw: Mapping[str, Any], source: Path | None = None) -> dict[str, Any]:
+    cfg = _validate(_schema_for(raw), raw, "")
     cfg["_source"] = str(source) if source else ""
     cfg["_base_dir"] = str(source.parent) if source else ""
     _cross_checks(cfg)
@@ -305,6 +342,14 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     ref = cfg["reference"]
     if ref["kind"] == "csv" and not ref["file"]:
         raise ConfigError("reference.file: a CSV profile needs a file")
+    ctrl = cfg["controller"]
+    sensor = cfg["sensor"]["driver"]
+    if (ctrl["kind"] == "ntsm" and ctrl["ntsm"]["velocity"] == "true"
+            and sensor not in VELOCITY_SENSORS):
+        # Otherwise the law would get NaN, read it as 0 and silently become plain STA.
+        raise ConfigError(f"controller.ntsm.velocity: 'true' needs a sensor that reports the "
+                          f"load velocity (sensor.driver = 'sim'); {sensor!r} reports position "
+                          "only: use 'differentiator'")
 
 
 def public(cfg: Mapping[str, Any]) -> dict[str, Any]:
