@@ -515,14 +515,16 @@ def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
     master, path = port
     with SerialAdcSensor(options(path, stream_rate_hz=1000.0, fault_after_ms=500.0,
                                  stale_after_ms=400.0), {}) as sensor:
-        sensor.read()
-        drained = time.monotonic_ns()
+        before = time.monotonic_ns()
+        sensor.read()  # the drain: it starts after `before`
         os.write(master, codec.encode_sample(1, 1_200_000))
         while sensor.frames == 0:  # seen as soon as it can be: the device's clock anchors here
             sensor.read()
         first = sensor.sample.stamp_ns
-        assert drained - 2_000_000 <= first <= time.monotonic_ns()
-        time.sleep(0.03)  # frames 2..31 "converted" meanwhile, delivered only now
+        # no earlier than the drain less the frame's wire time (10 bytes at 460800 Bd) and one
+        # board period of slack
+        assert before - 217_000 - 1_000_000 <= first <= time.monotonic_ns()
+        time.sleep(0.03)  # frames 2..28 lost; 29..31 converted since, delivered in a burst
         stamps: list[int] = []
 
         def spy(seq: int, value: float, seen_ns: int) -> None:
@@ -531,17 +533,17 @@ def test_stamps_follow_the_device_clock(port: tuple[int, str]) -> None:
 
         assert sensor.link is not None
         sensor.link.on_sample = spy
-        os.write(master, b"".join(codec.encode_sample(s, 1_200_000 + s) for s in (2, 3, 31)))
+        os.write(master, b"".join(codec.encode_sample(s, 1_200_000 + s) for s in (29, 30, 31)))
         time.sleep(0.002)
         sample = sensor.read()
         seen_bound = time.monotonic_ns()
         assert sample.status == OK, sample.reason
+        assert sensor.seq_gaps == 27
         # 30 periods by the counter, each of the three stamps pulled toward its sighting by
         # 1/64 of the way at most (drivers/device_clock.py)
         assert 30e6 <= sample.stamp_ns - first <= 30e6 + 3 * (seen_bound - first) / 64
-        # one period, pulled toward the sighting (some 32 ms later) by 1/64 of the way
-        assert 1_000_000 <= stamps[1] - stamps[0] <= 1_000_000 + 40_000_000 // 64
-        assert sensor.seq_gaps == 27
+        # one period apart, pulled toward the sighting by 1/64 of the way at most
+        assert 1_000_000 <= stamps[1] - stamps[0] <= 1_000_000 + (seen_bound - first) / 64
         # a device that ran early (a frame seen before its predicted time) is stamped when seen
         time.sleep(0.002)
         os.write(master, codec.encode_sample(40, 1_200_000))
