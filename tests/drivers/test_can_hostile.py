@@ -128,7 +128,10 @@ def test_error_passive_is_a_fault_until_error_active(node: CanPeer, rx: str) -> 
         node.pdo(1000)
         assert settle(sensor, lambda s: s.status == OK).status == OK
         node.error_frame(co.ERR_CRTL, bytes([0, co.CRTL_RX_WARNING, 0, 0, 0, 0, 0, 0]))
-        assert drain(sensor).status == OK  # a warning: counted only
+        node.pdo(1000)
+        sample = settle(sensor, lambda s: sensor.shared is not None
+                        and sensor.shared.health.warnings == 1 and s.status == OK)
+        assert sample.status == OK, sample.reason  # a warning: counted only
         node.error_frame(co.ERR_CRTL, bytes([0, co.CRTL_TX_PASSIVE, 0, 0, 0, 0, 0, 0]))
         sample = settle(sensor, lambda s: s.status == FAULT)
         assert "error passive" in sample.reason
