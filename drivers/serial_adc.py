@@ -142,7 +142,6 @@ class SerialAdcSensor(Driver):
         self.settings = serial_link.link_settings(options, options["framing"] == "ascii",
                                                   options["ascii_checksum"])
         self.poll = options["mode"] == "poll"
-        self.stream = not self.poll
         self.binary = options["framing"] == "binary"
         self.period_ns = int(1e9 / options["stream_rate_hz"])
         self.clock = DeviceClock(self.period_ns, int(options["fault_after_ms"] * 1e6))
