@@ -17,7 +17,9 @@ Both nodes answer expedited SDO downloads. Faults (``options["fault"] = "KIND@T"
 seconds from the ready line): ``exit`` (the adapter is unplugged: the pty closes), ``stop``
 (the adapter goes silent: no frames, no answers), ``heartbeat_lost`` (the transmitter stops its
 heartbeat, PDOs continue), ``node_reset`` (the transmitter resets: a boot-up message, then
-pre-operational -- heartbeats 0x7F, no PDOs).
+pre-operational -- heartbeats 0x7F, no PDOs), ``foreign_frames`` (beside each position PDO the
+bus carries an extended (29-bit) frame and a remote frame with the PDO's id, the extended one
+with all data bytes 0xFF: neither is the transmitter's position).
 """
 
 from __future__ import annotations
@@ -140,6 +142,11 @@ class CanRig:
             counts = max(0, min((1 << (8 * size)) - 1, counts))
         self.send(self.pdo_id, encode_position(counts, size, s["signed"], s["byte_order"],
                                                s["byte_offset"], self.pos_dlc))
+        if self.channel_open and self.fault.active("foreign_frames", self._t(time.monotonic())):
+            dlc = self.pos_dlc
+            self.out += f"T{self.pdo_id:08X}{dlc}{'FF' * dlc}\r".encode()  # extended
+            self.out += f"r{self.pdo_id:03X}{dlc}\r".encode()  # remote
+            self.frames_out += 2
 
     def due(self, now: float) -> float:
         nxt = now + 0.05

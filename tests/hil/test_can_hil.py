@@ -92,6 +92,21 @@ def test_server_faults(kind: str, reason: str | tuple[str, ...]) -> None:
                 assert sensor.read().status == FAULT
 
 
+def test_extended_and_remote_frames_with_the_pdo_id_are_not_the_position() -> None:
+    """Over the real SLCAN pty: 29-bit frames (all bytes 0xFF) and remote frames carrying the
+    position PDO's id arrive beside every PDO; the position never takes their value."""
+    with plant_server("hil-can.toml", fault=f"foreign_frames@{FAULT_AT_S}") as (_, live):
+        with sensor_of(live) as sensor:
+            time.sleep(FAULT_AT_S)
+            sample, counts = read_until(sensor, lambda s: False, 0.5)
+            shared = sensor.shared
+            assert shared is not None and shared.rx_ignored > 0
+            assert counts[FAULT] == 0
+            assert counts[OK] > 0.9 * sum(counts.values())
+            # inside the 300 mm stroke: 0xFFFFFFFF counts at 1 um would be 4294 m
+            assert 0.0 <= sample.position_m <= 0.3
+
+
 def test_adapter_refuses_like_a_real_one() -> None:
     """The SLCAN side answers as a Lawicel adapter would (BEL for what it refuses)."""
     cfg = load_config(CONFIG / "hil-can.toml")
