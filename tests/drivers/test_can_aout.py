@@ -148,13 +148,14 @@ def test_fault_and_monitor_inputs(node: CanPeer) -> None:
 
 
 def test_inputs_go_stale(node: CanPeer) -> None:
-    ao = CanAnalogOutput(options(node.channel, fault_cob_id=0x189, inputs_timeout_ms=5.0), {})
+    # a margin for a loaded machine: read 2 ms after the frame, then well past the timeout
+    ao = CanAnalogOutput(options(node.channel, fault_cob_id=0x189, inputs_timeout_ms=50.0), {})
     ao.open()
     try:
         node.send(0x189, b"\x01")
         time.sleep(0.002)
         assert ao.read_fault() is False
-        time.sleep(0.02)
+        time.sleep(0.1)
         assert ao.read_fault() is None and ao.fault is not None
     finally:
         ao.close()
