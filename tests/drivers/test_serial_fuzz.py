@@ -181,3 +181,52 @@ def test_driver_never_ok_with_a_value_not_from_a_valid_frame(
         if sample.status == OK:
             assert any(abs(sample.position_m - v) <= 1e-9 * max(1.0, abs(v)) for v in values)
     peer.read()
+
+
+def _status_frame(seq: int, flags: int, monitor: int) -> bytes:
+    from peers.serial_peer import crc16_modbus
+
+    body = bytes((0x04, seq & 0xFF, flags & 0xFF)) + monitor.to_bytes(2, "little", signed=True)
+    return b"\xa5\x5a" + body + crc16_modbus(body).to_bytes(2, "little")
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(sent=st.integers(1, 5), parts=st.lists(st.tuples(
+    st.integers(0, 2), seqs, st.integers(0, 7), st.integers(-32768, 32767),
+    st.binary(max_size=12)), max_size=10))
+def test_dac_status_only_from_a_valid_frame_answering_a_frame_sent(
+        peer: PtyPeer, sent: int, parts: list[tuple[int, int, int, int, bytes]]) -> None:
+    """The DAC transport's STATUS decoding: whatever the board sends, a status it reports
+    comes from a well-formed STATUS frame carrying the number of a DAC frame it sent."""
+    from ehss_rt.drivers.serial_dac import SerialDacOutput
+
+    opts = _validate(SerialDacOutput.OPTIONS, {"port": peer.path, "status_timeout_ms": 1000.0},
+                     "valve.serial")
+    dac = SerialDacOutput(opts, {})
+    dac.open()
+    try:
+        for _ in range(sent):
+            dac.write_volts(0.0)
+        peer.read()
+        sent_seqs = {(dac.seq - i) & 0xFF for i in range(sent)}
+        stream = b""
+        valid: set[tuple[int, int, int]] = set()
+        for kind, seq, flags, monitor, junk in parts:
+            if kind == 0:
+                stream += junk
+            else:
+                frame = _status_frame(seq, flags, monitor)
+                if kind == 2:
+                    frame = frame[:-1] + bytes([frame[-1] ^ 0x01])  # a broken CRC
+                else:
+                    valid.add((seq, flags, monitor))
+                stream += frame
+        os.write(peer.master, stream)
+        time.sleep(0.002)
+        dac.read_fault()
+        if dac.status_flags is not None:
+            assert dac.status_seq in sent_seqs
+            assert (dac.status_seq, dac.status_flags, dac.monitor_counts) in valid
+    finally:
+        dac.close()
