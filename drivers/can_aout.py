@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 
 from ehss_rt.drivers import can_bus
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 INT16_MAX = 32767
 
@@ -84,7 +84,7 @@ class CanAnalogOutput:
         if self.enable_mode == "byte":
             eb = options["enable_byte"]
             if self.ao_off <= eb < self.ao_off + 2:
-                raise ValueError("valve.can: enable_byte overlaps the reference INT16")
+                raise ConfigError("valve.can: enable_byte overlaps the reference INT16")
             dlc = max(dlc, eb + 1)
         self.frame = bytearray(dlc)
         self.en_frame = bytearray(1)

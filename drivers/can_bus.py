@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import can
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 Handler = Callable[[bytearray, int], None]  # (data, stamp_ns)
 
@@ -326,7 +326,7 @@ class SharedBus:
 
     def subscribe(self, can_id: int, handler: Handler) -> None:
         if can_id in self.handlers and self.handlers[can_id] is not handler:
-            raise ValueError(f"COB-ID {can_id:#05x} is already read by another driver")
+            raise ConfigError(f"COB-ID {can_id:#05x} is already read by another driver")
         self.handlers[can_id] = handler
 
     def unsubscribe(self, can_id: int) -> None:
@@ -428,7 +428,7 @@ class SharedBus:
                      timeout_s: float) -> str | None:
         """Expedited SDO write (CiA 301); None on success, else the reason. Open time only."""
         if size not in (1, 2, 4):
-            raise ValueError("expedited SDO: size must be 1, 2 or 4")
+            raise ConfigError("expedited SDO: size must be 1, 2 or 4")
         reply: list[bytearray] = []
         cmd = 0x23 | ((4 - size) << 2)  # expedited, size indicated
         data = bytearray(8)
@@ -481,7 +481,7 @@ def acquire(settings: dict[str, Any]) -> SharedBus:
         else:
             for name in _MUST_AGREE:
                 if shared.settings[name] != settings[name]:
-                    raise ValueError(f"CAN {key[0]}:{key[1]}: {name} {settings[name]!r} differs "
+                    raise ConfigError(f"CAN {key[0]}:{key[1]}: {name} {settings[name]!r} differs "
                                      f"from {shared.settings[name]!r} set by the driver sharing "
                                      "the bus")
         shared.users += 1

@@ -29,7 +29,7 @@ from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 from ehss_rt.drivers.device_clock import DeviceClock
 from ehss_rt.drivers.sample_age import AgeLimits
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 _FORMATS = {(2, True): "h", (2, False): "H", (4, True): "i", (4, False): "I"}
 
@@ -91,7 +91,7 @@ class CanPositionSensor(Driver):
         self.size = options["size"]
         self.need = self.offset + self.size
         if self.need > 8:
-            raise ValueError("sensor: byte_offset + size exceeds the 8 data bytes of a frame")
+            raise ConfigError("sensor: byte_offset + size exceeds the 8 data bytes of a frame")
         self.unpack_from = position_struct(self.size, options["signed"],
                                            options["byte_order"]).unpack_from
         self.scale = options["scale_m_per_count"]

@@ -44,13 +44,13 @@ from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 from ehss_rt.drivers.device_clock import DeviceClock
 from ehss_rt.drivers.sample_age import AgeLimits
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 
 def two_point(x_lo: float, y_lo: float, x_hi: float, y_hi: float) -> tuple[float, float]:
     """(gain, offset) of the line through two calibration points: y = gain * x + offset."""
     if x_hi == x_lo:
-        raise ValueError("two-point calibration: the two points have the same input")
+        raise ConfigError("two-point calibration: the two points have the same input")
     gain = (y_hi - y_lo) / (x_hi - x_lo)
     return gain, y_lo - gain * x_lo
 
@@ -219,11 +219,11 @@ class SerialAdcSensor(Driver):
         if self.link is not None:
             return
         if not self.settings["port"]:
-            raise ValueError("sensor.port: no serial port configured")
+            raise ConfigError("sensor.port: no serial port configured")
         link = serial_link.acquire(self.settings)
         if link.on_sample is not None:
             serial_link.release(link)
-            raise ValueError(f"{self.settings['port']}: another sensor already reads this port")
+            raise ConfigError(f"{self.settings['port']}: another sensor already reads this port")
         self._reset()
         link.on_sample = self._on_sample
         link.on_bad = self._on_bad

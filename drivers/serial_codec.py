@@ -39,6 +39,8 @@ from __future__ import annotations
 
 import struct
 
+from ehss_rt.schema import ConfigError
+
 SAMPLE = 0x01
 REQUEST = 0x02
 DAC = 0x03
@@ -207,7 +209,7 @@ class FrameScanner:
     def __init__(self, sync: bytes = DEFAULT_SYNC, ascii_lines: bool = False,
                  ascii_checksum: bool = True, ascii_requests: bool = False) -> None:
         if not sync or sync[0] < 0x80:
-            raise ValueError("the first sync byte must be >= 0x80 (not ASCII)")
+            raise ConfigError("the first sync byte must be >= 0x80 (not ASCII)")
         self.sync = bytes(sync)
         self.ascii_lines = ascii_lines
         self.ascii_checksum = ascii_checksum

@@ -26,7 +26,7 @@ from typing import Any, ClassVar
 from ehss_rt.drivers import serial_codec as codec
 from ehss_rt.drivers import serial_link
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 INT16_MAX = 32767
 
@@ -90,11 +90,11 @@ class SerialDacOutput:
         if self.link is not None:
             return
         if not self.settings["port"]:
-            raise ValueError("valve.serial.port: no serial port configured")
+            raise ConfigError("valve.serial.port: no serial port configured")
         link = serial_link.acquire(self.settings)
         if link.on_status is not None:
             serial_link.release(link)
-            raise ValueError(f"{self.settings['port']}: another DAC already uses this port")
+            raise ConfigError(f"{self.settings['port']}: another DAC already uses this port")
         self._reset()
         link.on_status = self._on_status
         self.link = link

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 
 from ehss_rt.drivers import serial_codec as codec
 
+from ehss_rt.schema import ConfigError
+
 # pyserial's PARITY_NONE / EVEN / ODD are these letters; pyserial itself is imported when a
 # port opens, not when a valve config that merely lists this transport is loaded.
 PARITIES = {"N": "N", "E": "E", "O": "O"}
@@ -288,7 +290,7 @@ def acquire(settings: dict[str, Any]) -> SerialLink:
         else:
             for key in _SHARED:
                 if link.settings[key] != settings[key]:
-                    raise ValueError(f"{settings['port']}: {key} {settings[key]!r} differs from "
+                    raise ConfigError(f"{settings['port']}: {key} {settings[key]!r} differs from "
                                      f"{link.settings[key]!r} set by the driver sharing the port")
             # a later user may add ASCII parsing (the DAC acquires with binary only)
             if settings["ascii"] and not link.scanner.ascii_lines:
@@ -329,9 +331,9 @@ def link_settings(options: dict[str, Any], ascii_lines: bool = False,
                                         "exclusive", "low_latency")}
     sync = options["sync"]
     if not (1 <= len(sync) <= 4) or not all(isinstance(b, int) and 0 <= b <= 255 for b in sync):
-        raise ValueError(f"sync: {sync!r} is not 1 to 4 byte values")
+        raise ConfigError(f"sync: {sync!r} is not 1 to 4 byte values")
     if sync[0] < 0x80:
-        raise ValueError(f"sync: the first byte {sync[0]:#x} must be >= 0x80")
+        raise ConfigError(f"sync: the first byte {sync[0]:#x} must be >= 0x80")
     settings["sync"] = bytes(sync)
     settings["ascii"] = ascii_lines
     settings["ascii_checksum"] = ascii_checksum
