@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import struct
 
+from ehss_rt.drivers.crc16 import crc16_modbus  # re-exported: serial_dac uses codec.crc16_modbus
+
 SAMPLE = 0x01
 REQUEST = 0x02
 DAC = 0x03
@@ -58,33 +60,6 @@ _I32 = struct.Struct("<i")
 _DAC = struct.Struct("<Bh")
 _CONFIG = struct.Struct("<Hh")
 _CRC = struct.Struct("<H")
-
-
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-        table.append(crc)
-    return tuple(table)
-
-
-_TABLE = _crc_table()
-
-
-def crc16_modbus(data: bytes | bytearray | memoryview, start: int = 0,
-                 end: int | None = None) -> int:
-    """CRC-16/MODBUS (poly 0x8005 reflected, init 0xFFFF) of ``data[start:end]``.
-
-    Indices instead of a slice so the hot path can check a frame inside its receive buffer
-    without copying it out first.
-    """
-    crc = 0xFFFF
-    table = _TABLE
-    for i in range(start, len(data) if end is None else end):
-        crc = (crc >> 8) ^ table[(crc ^ data[i]) & 0xFF]
-    return crc
 
 
 def frame_len(ftype: int, sync_len: int = 2) -> int:
