@@ -1,37 +1,61 @@
-"""Modbus TCP / RTU I/O: a position transmitter and an analog-output module (pymodbus, sync).
+"""Modbus TCP / RTU I/O: a position transmitter and an analog-output module.
 
-Two layers, kept apart so the first can be tested without any I/O:
+Three layers, kept apart so the first two can be tested without any I/O:
 
 * pure codecs: :class:`RegisterCodec` (INT16 / UINT16 / INT32 / UINT32 / FLOAT32, word and
   byte order), :class:`LinearScale` (raw <-> engineering units), :class:`AnalogScale`
-  (volts <-> a DAC's raw code) and :func:`crc16`;
+  (volts <-> a DAC's raw code);
+* the wire (``drivers/modbus_wire.py``): requests, reply validation against the request,
+  TCP and RTU exchanges with a total deadline;
 * drivers: :class:`ModbusPositionSensor` (a ``[sensor]`` driver) and
   :class:`ModbusAnalogOutput` (a valve transport, ``[valve.modbus]``; see
   ``drivers.atos_dhzo.AnalogOutputTransport``).
 
-Every request has an explicit timeout and is sent once (``retries=0``): a retry would hide a
-failing link and stretch the cycle by whole timeouts. A failed request -- Modbus exception
-response, timeout, CRC error, disconnect -- becomes a FAULT sample or a transport fault with
-the cause as its reason; nothing in the cycle raises. After a disconnect nothing reconnects
-inside the cycle either (a connect can block for the whole timeout); ``open()`` does that.
+The contract (docs/drivers-contract.md): every request is sent once (a retry would hide a
+failing link and stretch the cycle by whole timeouts); ``timeout_ms`` bounds the whole call,
+send to last byte, whatever the peer does; a reply is taken only if it answers *this*
+request (function code, unit, byte count, write echo; TCP transaction id; RTU CRC and
+alternating read length); anything else -- Modbus exception, timeout, CRC error, a foreign
+or malformed reply, a disconnect, even a bug -- becomes a FAULT sample or a transport fault
+with the cause as its reason. Nothing raises out of ``read()``, the transport's calls or
+``close()``; nothing reconnects inside the cycle (``open()`` does that).
 
-pymodbus is imported in ``open()``, so loading a config that names another transport never
-imports it.
+``[valve.modbus] read_write = true`` writes the reference with function code 23 and reads
+the sensor's registers in the same request (a shared coupler): the sensor's next ``read()``
+takes that reading, stamped when it was taken, instead of sending its own request -- one
+transaction per cycle.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import socket
 import struct
 import time
 from collections.abc import Sequence
 from typing import Any, ClassVar
 
 from ehss_rt.drivers.base import OK, Driver, PositionSample
+from ehss_rt.drivers.modbus_wire import (
+    EXCEPTION_NAMES,
+    READ_COILS,
+    READ_DISCRETE_INPUTS,
+    READ_HOLDING,
+    READ_INPUT,
+    READ_WRITE_REGISTERS,
+    WRITE_COIL,
+    WRITE_REGISTER,
+    WRITE_REGISTERS,
+    Link,
+    Request,
+    RtuLink,
+    TcpLink,
+)
+from ehss_rt.drivers.modbus_wire import OK as REPLY_OK
 
 from ehss_rt.schema import ConfigError, Key
+
+__all__ = ["EXCEPTION_NAMES", "AnalogScale", "LinearScale", "ModbusAnalogOutput",
+           "ModbusBus", "ModbusPositionSensor", "RegisterCodec"]
 
 # --------------------------------------------------------------------------------------------
 # Pure codecs
@@ -214,28 +238,6 @@ class AnalogScale:
         return self.volts_lo + self.volts_hi - volts if self.invert else volts
 
 
-def crc16(data: bytes) -> int:
-    """Modbus RTU CRC-16 (poly 0xA001 reflected, init 0xFFFF); sent low byte first."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ 0xA001 if crc & 1 else crc >> 1
-    return crc
-
-
-def rtu_frame_ok(frame: bytes) -> bool:
-    return len(frame) >= 4 and crc16(frame[:-2]) == int.from_bytes(frame[-2:], "little")
-
-
-EXCEPTION_NAMES = {
-    1: "illegal function", 2: "illegal data address", 3: "illegal data value",
-    4: "server device failure", 5: "acknowledge", 6: "server device busy",
-    8: "memory parity error", 10: "gateway path unavailable",
-    11: "gateway target failed to respond",
-}
-
-
 def parse_endpoint(mode: str, endpoint: str) -> tuple[str, int]:
     """("host", port) for TCP ("host:port", "[v6]:port", or "host" for port 502); for RTU
     the device path and 0."""
@@ -261,12 +263,17 @@ CONNECTION: dict[str, Any] = {
     "endpoint": Key(str, "127.0.0.1:502", "TCP: host:port; RTU: serial device path. The "
                     "string @hil is replaced by the HIL server's endpoint"),
     "unit": Key(int, 1, "Modbus unit / device id (slave address)", min=0, max=247),
-    "timeout_ms": Key(float, 20.0, "response timeout per request; no retries", "ms",
+    "timeout_ms": Key(float, 20.0, "bound of each driver call, send to last byte; no "
+                      "retries", "ms",
                       min=0.5, max=10000.0),
     "baudrate": Key(int, 115200, "RTU bit rate", "bit/s", min=300, max=4_000_000),
     "parity": Key(str, "N", "RTU parity", choices=("N", "E", "O")),
     "stopbits": Key(int, 1, "RTU stop bits", choices=(1, 2)),
     "bytesize": Key(int, 8, "RTU data bits", choices=(7, 8)),
+    "alternate_length": Key(bool, True, "RTU: every other register read asks for one "
+                            "register more, so a late or repeated answer to the previous "
+                            "read never passes as this one's (RTU has no transaction id); "
+                            "false for a device that refuses the register after the last"),
 }
 
 REGISTER_TABLES = ("input", "holding")
@@ -294,31 +301,39 @@ def _check_orders(where: str, options: dict[str, Any]) -> RegisterCodec:
 
 
 # --------------------------------------------------------------------------------------------
-# The shared client
+# The shared line
 # --------------------------------------------------------------------------------------------
 
 
 class ModbusBus:
-    """One pymodbus sync client per endpoint, shared by every driver that names it.
+    """One connection per endpoint, shared by every driver that names it.
 
-    A serial port can be opened once (pymodbus locks it), and an RS-485 line has one master
-    polling every device on it; many TCP modules also limit their connections. So the sensor
-    and the output module on the same endpoint share one client; each keeps its own unit id.
+    A serial port can be opened once, and an RS-485 line has one master polling every device
+    on it; many TCP modules also limit their connections. So the sensor and the output module
+    on the same endpoint share one link; each keeps its own unit id, requests and timeout.
+
+    ``shared_*`` carry the position registers that the output module's FC 23 write read,
+    for the sensor's next ``read()`` (``shared_fresh`` until it takes them).
     """
 
     _buses: ClassVar[dict[tuple[str, str], ModbusBus]] = {}
+    CONNECT_TIMEOUT_S = 3.0  # open() only, never in the cycle
 
     def __init__(self, conn: dict[str, Any]) -> None:
         self.conn = dict(conn)
         self.mode: str = conn["mode"]
         self.endpoint: str = conn["endpoint"]
-        self.timeout_s = conn["timeout_ms"] * 1e-3
+        host, port = parse_endpoint(self.mode, self.endpoint)
+        self.link: Link
+        if self.mode == "tcp":
+            self.link = TcpLink(host, port, self.endpoint)
+        else:
+            self.link = RtuLink(host, conn["baudrate"], conn["bytesize"], conn["parity"],
+                                conn["stopbits"])
         self.users = 0
-        self.client: Any = None
-        self.rx: bytes = b""  # what arrived for the request under way (see classify)
-        self.exc_types: tuple[type[BaseException], ...] = ()
-        self.conn_exc: type[BaseException] = ConnectionError
-        self.io_exc: type[BaseException] = OSError
+        self.shared_registers: list[int] = []
+        self.shared_stamp_ns = 0
+        self.shared_fresh = False
 
     @classmethod
     def acquire(cls, conn: dict[str, Any]) -> ModbusBus:
@@ -331,8 +346,8 @@ class ModbusBus:
             raise ConfigError(f"{conn['endpoint']}: two drivers name the same serial line "
                               f"with different settings")
         if not bus.connected:  # first user, or the link died since: connect (not in a cycle)
-            bus.close()
-            bus._connect()
+            bus.link.close()
+            bus.link.open(max(cls.CONNECT_TIMEOUT_S, 2e-3 * conn["timeout_ms"]))
         bus.users += 1
         return bus
 
@@ -343,122 +358,78 @@ class ModbusBus:
             self.close()
             ModbusBus._buses.pop((self.mode, self.endpoint), None)
 
-    def _trace(self, sending: bool, data: bytes) -> bytes:
-        # pymodbus hands every packet out and every received buffer in through here; keeping a
-        # reference (no copy) lets a timeout say whether bytes did arrive (a CRC error or
-        # garbage) or nothing did (a real timeout).
-        self.rx = b"" if sending else data
-        return data
-
-    def _connect(self) -> None:
-        from pymodbus.client import ModbusSerialClient, ModbusTcpClient
-        from pymodbus.exceptions import ConnectionException, ModbusIOException
-
-        self.conn_exc, self.io_exc = ConnectionException, ModbusIOException
-        pm_log = logging.getLogger("pymodbus.logging")
-        if pm_log.level == logging.NOTSET:
-            # Each failure is already reported in a sample's or fault's reason; pymodbus's own
-            # error line would be a write to stderr inside the cycle.
-            pm_log.setLevel(logging.CRITICAL)
-        host, port = parse_endpoint(self.mode, self.endpoint)
-        client: Any
-        if self.mode == "tcp":
-            client = ModbusTcpClient(host, port=port, timeout=self.timeout_s, retries=0,
-                                     trace_packet=self._trace)
-        else:
-            c = self.conn
-            client = ModbusSerialClient(host, baudrate=c["baudrate"], bytesize=c["bytesize"],
-                                        parity=c["parity"], stopbits=c["stopbits"],
-                                        timeout=self.timeout_s, retries=0,
-                                        trace_packet=self._trace)
-        if not client.connect():
-            client.close()
-            raise ConnectionError(f"Modbus {self.mode.upper()} {self.endpoint}: cannot connect")
-        if self.mode == "tcp" and client.socket is not None:
-            # One small request, one small answer: never let Nagle hold a request back.
-            client.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.client = client
-
     @property
     def connected(self) -> bool:
-        return self.client is not None and self.client.connected
+        return self.link.connected
 
     def close(self) -> None:
-        if self.client is not None:
-            try:
-                self.client.close()
-            except Exception:  # noqa: BLE001 - closing must not raise
-                pass
-            self.client = None
+        self.link.close()
 
-    def classify(self, exc: BaseException) -> str:
-        """A one-line cause for a failed request."""
-        if isinstance(exc, self.conn_exc) or isinstance(exc, ConnectionError):
-            return f"disconnected ({self.mode.upper()} {self.endpoint})"
-        if isinstance(exc, self.io_exc):
-            text = str(exc)
-            if "No response" in text or "no response" in text:
-                rx = self.rx
-                if rx:
-                    if self.mode == "rtu":
-                        kind = "CRC error" if len(rx) >= 4 and not rtu_frame_ok(rx) else (
-                            "malformed frame")
-                        return f"bad response: {kind} ({len(rx)} bytes)"
-                    return f"bad response: malformed frame ({len(rx)} bytes)"
-                if not self.connected:
-                    return f"disconnected ({self.mode.upper()} {self.endpoint})"
-                return f"timeout: no response within {self.timeout_s * 1e3:g} ms"
-            return f"bad response: {text}"
-        if isinstance(exc, OSError):
-            return f"disconnected ({exc.__class__.__name__}: {exc})"
-        return f"{exc.__class__.__name__}: {exc}"
-
-    def request(self, fn_name: str, address: int, unit: int, **kw: Any) -> tuple[Any, str]:
-        """(response, "") or (None, reason). Never raises; never reconnects."""
-        client = self.client
-        if client is None or not client.connected:
-            return None, f"disconnected ({self.mode.upper()} {self.endpoint})"
-        self.rx = b""
-        try:
-            rr = getattr(client, fn_name)(address, device_id=unit, **kw)
-        except Exception as exc:  # noqa: BLE001 - the cycle must not raise
-            return None, self.classify(exc)
-        if rr.isError():
-            code = getattr(rr, "exception_code", 0)
-            return None, (f"modbus exception {code} "
-                          f"({EXCEPTION_NAMES.get(code, 'unknown')}) from unit {unit}")
-        return rr, ""
+    def request(self, req: Request, deadline_ns: int, timeout_ms: float) -> bool:
+        """True when ``req`` was answered by its reply (data in ``req``) before
+        ``deadline_ns``; False with ``req.reason``. Never raises; never reconnects."""
+        return self.link.exchange(req, deadline_ns, timeout_ms) == REPLY_OK
 
 
 class _DigitalInput:
     """One boolean signal: a discrete input, a coil, or bits of a register."""
 
-    __slots__ = ("kind", "address", "mask", "active_low", "_fn", "_bits")
+    __slots__ = ("kind", "mask", "active_low", "req", "_bits")
 
-    FUNCTIONS: ClassVar[dict[str, tuple[str, bool]]] = {
-        "discrete_input": ("read_discrete_inputs", True),
-        "coil": ("read_coils", True),
-        "input": ("read_input_registers", False),
-        "holding": ("read_holding_registers", False),
+    FUNCTIONS: ClassVar[dict[str, tuple[int, bool]]] = {
+        "discrete_input": (READ_DISCRETE_INPUTS, True),
+        "coil": (READ_COILS, True),
+        "input": (READ_INPUT, False),
+        "holding": (READ_HOLDING, False),
     }
 
-    def __init__(self, options: dict[str, Any]) -> None:
+    def __init__(self, options: dict[str, Any], unit: int, alternate: bool) -> None:
         self.kind = options["kind"]
-        self.address = options["address"]
         self.mask = options["mask"]
         self.active_low = options["active_low"]
-        self._fn, self._bits = self.FUNCTIONS.get(self.kind, ("", False))
+        fc, self._bits = self.FUNCTIONS.get(self.kind, (0, False))
+        self.req = Request(unit, fc, options["address"], 1, alternate=alternate) if fc else None
 
     @property
     def wired(self) -> bool:
-        return self.kind != "none"
+        return self.req is not None
 
-    def read(self, bus: ModbusBus, unit: int) -> tuple[bool | None, str]:
-        rr, reason = bus.request(self._fn, self.address, unit, count=1)
-        if rr is None:
-            return None, reason
-        raw = bool(rr.bits[0]) if self._bits else bool(rr.registers[0] & self.mask)
+    def read(self, bus: ModbusBus, timeout_ms: float) -> tuple[bool | None, str]:
+        req = self.req
+        assert req is not None
+        if not bus.request(req, time.monotonic_ns() + int(timeout_ms * 1e6), timeout_ms):
+            return None, req.reason
+        raw = req.bits[0] if self._bits else bool(req.registers[0] & self.mask)
         return raw != self.active_low, ""
+
+
+def _alternate(options: dict[str, Any]) -> bool:
+    return options["mode"] == "rtu" and options["alternate_length"]
+
+
+class PositionLayout:
+    """Where the sensor's value (and an adjacent status word) sit in one register read."""
+
+    # A status register at most this many registers away is read in the same request.
+    SPAN_MAX = 16
+
+    def __init__(self, options: dict[str, Any], count: int) -> None:
+        st = options["status"]
+        self.fc = READ_HOLDING if options["table"] == "holding" else READ_INPUT
+        self.first: int = options["address"]
+        self.count = count
+        self.status_offset = -1  # the status's index in the reply, when it is in it
+        self.status_fc = 0  # a separate request for the status, when it is not adjacent
+        self.status_address: int = st["address"]
+        if st["table"] != "none":
+            lo_addr = min(self.first, st["address"])
+            hi_addr = max(self.first + count, st["address"] + 1)
+            if st["table"] == options["table"] and hi_addr - lo_addr <= self.SPAN_MAX:
+                self.first, self.count = lo_addr, hi_addr - lo_addr
+                self.status_offset = st["address"] - lo_addr
+            else:
+                self.status_fc = READ_HOLDING if st["table"] == "holding" else READ_INPUT
+        self.value_offset: int = options["address"] - self.first
 
 
 # --------------------------------------------------------------------------------------------
@@ -469,9 +440,11 @@ class _DigitalInput:
 class ModbusPositionSensor(Driver):
     """A linear position transmitter (or an analog-input module reading one) over Modbus.
 
-    Each ``read()`` is one request (two when the status register is not next to the value):
-    the position registers, decoded, checked against the burnout codes and the valid raw
-    range, scaled to metres. ``stamp_ns`` is the midpoint of request and answer.
+    Each ``read()`` is one request (two when the status register is not next to the value;
+    both inside one ``timeout_ms``): the position registers, decoded, checked against the
+    burnout codes and the valid raw range, scaled to metres. ``stamp_ns`` is the midpoint of
+    request and answer. With ``[valve.modbus] read_write`` the output module's FC 23 write
+    reads the registers, and ``read()`` takes that reading when there is a new one.
     """
 
     OPTIONS: ClassVar[dict[str, Any]] = {
@@ -510,13 +483,12 @@ class ModbusPositionSensor(Driver):
         },
     }
 
-    # A status register at most this many registers away is read in the same request.
-    SPAN_MAX = 16
-
     def __init__(self, options: dict[str, Any], cfg: dict[str, Any]) -> None:
         self.options = options
         self.conn = {k: options[k] for k in CONNECTION}
         self.unit: int = options["unit"]
+        self.timeout_ms: float = options["timeout_ms"]
+        self.timeout_ns = int(self.timeout_ms * 1e6)
         self.codec = _check_orders("sensor", options)
         try:
             if options["scaling"] == "two_point":
@@ -538,23 +510,14 @@ class ModbusPositionSensor(Driver):
         except ValueError:
             raise ConfigError(f"sensor.endpoint: {options['endpoint']!r} is not host:port"
                               ) from None
-        self.read_fn = f"read_{options['table']}_registers"
-        st = options["status"]
-        self.status_mask: int = st["fault_mask"]
-        self.status_fn = ""  # a separate request for the status, when it is not adjacent
-        self.status_offset = -1  # its index in the position response, when it is
-        self.first = options["address"]
-        self.count = self.codec.count
-        if st["table"] != "none":
-            lo_addr = min(self.first, st["address"])
-            hi_addr = max(self.first + self.codec.count, st["address"] + 1)
-            if st["table"] == options["table"] and hi_addr - lo_addr <= self.SPAN_MAX:
-                self.first, self.count = lo_addr, hi_addr - lo_addr
-                self.status_offset = st["address"] - lo_addr
-            else:
-                self.status_fn = f"read_{st['table']}_registers"
-        self.value_offset = options["address"] - self.first
-        self.status_address: int = st["address"]
+        self.layout = lay = PositionLayout(options, self.codec.count)
+        self.first, self.count = lay.first, lay.count
+        self.status_offset, self.value_offset = lay.status_offset, lay.value_offset
+        self.status_mask: int = options["status"]["fault_mask"]
+        alternate = _alternate(options)
+        self.req = Request(self.unit, lay.fc, lay.first, lay.count, alternate=alternate)
+        self.status_req = (Request(self.unit, lay.status_fc, lay.status_address, 1,
+                                   alternate=alternate) if lay.status_fc else None)
         self.sample = PositionSample()
         self.bus: ModbusBus | None = None
         self.last_raw: int | float = 0
@@ -564,37 +527,51 @@ class ModbusPositionSensor(Driver):
             self.bus = ModbusBus.acquire(self.conn)
 
     def close(self) -> None:
-        if self.bus is not None:
-            self.bus.release()
-            self.bus = None
+        bus, self.bus = self.bus, None
+        if bus is not None:
+            try:
+                bus.release()
+            except Exception:  # noqa: BLE001 - closing must not raise
+                pass
 
     def read(self) -> PositionSample:
+        try:
+            return self._read()
+        except Exception as exc:  # noqa: BLE001 - a last line of defence: a bug is a fault
+            self.sample.fault(f"{type(exc).__name__}: {exc}")
+            return self.sample
+
+    def _read(self) -> PositionSample:
         sample = self.sample
         bus = self.bus
         if bus is None:
             sample.fault("not open")
             return sample
-        sent = time.monotonic_ns()
-        rr, reason = bus.request(self.read_fn, self.first, self.unit, count=self.count)
-        if rr is None:
-            sample.fault(reason)
-            return sample
-        # The module took the value while the request was in flight: the midpoint is the best
-        # estimate of when, and halves the jitter a receive-time stamp would carry.
-        stamp = (sent + time.monotonic_ns()) // 2
-        regs = rr.registers
-        if len(regs) < self.count:
-            sample.fault(f"bad response: {len(regs)} registers, expected {self.count}")
-            return sample
+        mono = time.monotonic_ns
+        sent = mono()
+        deadline = sent + self.timeout_ns
+        if bus.shared_fresh:  # read by the valve's FC 23 write since the last read()
+            bus.shared_fresh = False
+            regs = bus.shared_registers
+            stamp = bus.shared_stamp_ns
+        else:
+            req = self.req
+            if not bus.request(req, deadline, self.timeout_ms):
+                sample.fault(req.reason)
+                return sample
+            # The module took the value while the request was in flight: the midpoint is
+            # the best estimate of when, and halves the jitter a receive-time stamp carries.
+            stamp = (sent + mono()) // 2
+            regs = req.registers
         if self.status_offset >= 0:
             status = regs[self.status_offset]
             if status & self.status_mask:
                 sample.fault(f"module status 0x{status:04X}")
                 return sample
-        elif self.status_fn:
-            st, reason = bus.request(self.status_fn, self.status_address, self.unit, count=1)
-            if st is None:
-                sample.fault(reason)
+        elif self.status_req is not None:
+            st = self.status_req
+            if not bus.request(st, deadline, self.timeout_ms):
+                sample.fault(st.reason)
                 return sample
             status = st.registers[0]
             if status & self.status_mask:
@@ -609,7 +586,7 @@ class ModbusPositionSensor(Driver):
             sample.fault(f"raw {raw!r} outside the valid range [{self.raw_min}, {self.raw_max}]")
             return sample
         sample.set(self.scale.to_value(raw), stamp, OK, "")
-        sample.age_ns = time.monotonic_ns() - stamp
+        sample.age_ns = mono() - stamp
         return sample
 
 
@@ -622,10 +599,12 @@ class ModbusAnalogOutput(Driver):
     """An analog output channel of a Modbus I/O module, plus the valve's digital lines.
 
     The reference goes to a holding register as a raw DAC code (``raw_lo..raw_hi`` for
-    ``volts_lo..volts_hi``). Optional, each its own sub-table: an enable output (coil or
-    holding register), the valve's fault output and an external e-stop (discrete input, coil
-    or register bits), the valve's monitor output (an analog input), and the module's own
-    communication watchdog, armed in ``open()``.
+    ``volts_lo..volts_hi``), with FC 6, 16, or 23 (``read_write``: the sensor's registers
+    are read in the same request). Optional, each its own sub-table: an enable output (coil
+    or holding register), the valve's fault output and an external e-stop (discrete input,
+    coil or register bits), the valve's monitor output (an analog input), and the module's
+    own communication watchdog, armed in ``open()``. No call raises: a failure sets
+    ``fault`` and returns False / None.
     """
 
     OPTIONS: ClassVar[dict[str, Any]] = {
@@ -641,6 +620,9 @@ class ModbusAnalogOutput(Driver):
         "raw_hi": Key(int, 65535, "raw code for volts_hi", min=-32768, max=65535),
         "invert": Key(bool, False, "polarity: mirror the voltage inside its range"),
         "write_multiple": Key(bool, False, "write with function 16 (some modules refuse 6)"),
+        "read_write": Key(bool, False, "write with function 23 and read the sensor's position "
+                          "registers in the same request (one transaction per cycle); needs "
+                          "the sensor on this endpoint and unit, in holding registers"),
         "enable": {
             "kind": Key(str, "none", "the valve's enable input, driven by the module",
                         choices=("none", "coil", "holding")),
@@ -677,6 +659,8 @@ class ModbusAnalogOutput(Driver):
         self.options = options
         self.conn = {k: options[k] for k in CONNECTION}
         self.unit: int = options["unit"]
+        self.timeout_ms: float = options["timeout_ms"]
+        self.timeout_ns = int(self.timeout_ms * 1e6)
         self.codec = _check_orders("valve.modbus", options)
         try:
             self.scale = AnalogScale(options["volts_lo"], options["volts_hi"], options["raw_lo"],
@@ -693,21 +677,57 @@ class ModbusAnalogOutput(Driver):
             except ValueError as exc:
                 raise ConfigError(f"valve.modbus.raw_lo/raw_hi: {exc}") from None
         self.address: int = options["address"]
-        self.write_multiple: bool = options["write_multiple"]
+        unit = self.unit
+        alternate = _alternate(options)
+        if options["read_write"]:
+            lay = self._read_write_layout(options, cfg)
+            self.write_req = Request(unit, READ_WRITE_REGISTERS, lay.first, lay.count,
+                                     write_address=self.address, write_quantity=1,
+                                     alternate=alternate)
+        elif options["write_multiple"]:
+            self.write_req = Request(unit, WRITE_REGISTERS, self.address, 1)
+        else:
+            self.write_req = Request(unit, WRITE_REGISTER, self.address, 1)
+        self.read_write: bool = options["read_write"]
         en = options["enable"]
         self.enable_kind: str = en["kind"]
-        self.enable_address: int = en["address"]
         self.enable_values = (en["off_value"], en["on_value"])
         self.enable_active_low: bool = en["active_low"]
-        self.fault_in = _DigitalInput(options["fault"])
-        self.estop_in = _DigitalInput(options["estop"])
+        self.enable_req = (Request(unit, WRITE_COIL, en["address"]) if self.enable_kind == "coil"
+                           else Request(unit, WRITE_REGISTER, en["address"]))
+        self.fault_in = _DigitalInput(options["fault"], unit, alternate)
+        self.estop_in = _DigitalInput(options["estop"], unit, alternate)
         self.monitor_table: str = mon["table"]
-        self.monitor_fn = f"read_{mon['table']}_registers"
-        self.monitor_address: int = mon["address"]
+        self.monitor_req = (Request(unit, READ_HOLDING if mon["table"] == "holding"
+                                    else READ_INPUT, mon["address"], 1, alternate=alternate)
+                            if mon["table"] != "none" else None)
         self.watchdog = options["watchdog"]
         self.fault: str | None = None
         self.bus: ModbusBus | None = None
         self.last_raw = 0
+
+    @staticmethod
+    def _read_write_layout(options: dict[str, Any], cfg: dict[str, Any]) -> PositionLayout:
+        """The sensor's read, for FC 23 -- refused unless one request can carry it."""
+        sensor = cfg.get("sensor", {})
+        where = "valve.modbus.read_write"
+        if sensor.get("driver") != "modbus":
+            raise ConfigError(f"{where}: needs sensor.driver = 'modbus'")
+        for key in ("mode", "endpoint", "unit"):
+            if sensor.get(key) != options[key]:
+                raise ConfigError(f"{where}: the sensor's {key} ({sensor.get(key)!r}) must be "
+                                  f"the output module's ({options[key]!r}): one coupler")
+        if sensor.get("table") != "holding":
+            raise ConfigError(f"{where}: FC 23 reads holding registers; sensor.table is "
+                              f"{sensor.get('table')!r}")
+        lay = PositionLayout(sensor, FORMATS[sensor["format"]][1])
+        if lay.status_fc:
+            raise ConfigError(f"{where}: the sensor's status register must be next to the "
+                              f"position, in holding registers (one request)")
+        if lay.first <= options["address"] < lay.first + lay.count:
+            raise ConfigError(f"{where}: the output register {options['address']} lies "
+                              f"inside the sensor's registers")
+        return lay
 
     def open(self) -> None:
         if self.bus is not None:
@@ -716,64 +736,84 @@ class ModbusAnalogOutput(Driver):
         wd = self.watchdog
         if wd["address"] >= 0:
             value = max(1, math.ceil(wd["timeout_ms"] / wd["count_ms"]))
-            rr, reason = self.bus.request("write_register", wd["address"], self.unit,
-                                          value=min(value, 0xFFFF))
-            if rr is None:
+            req = Request(self.unit, WRITE_REGISTER, wd["address"])
+            req.set_word(min(value, 0xFFFF))
+            if not self.bus.request(req, time.monotonic_ns() + self.timeout_ns,
+                                    self.timeout_ms):
                 self.close()
                 raise ConnectionError(f"valve.modbus: arming the module watchdog failed: "
-                                      f"{reason}")
+                                      f"{req.reason}")
 
     def close(self) -> None:
-        if self.bus is not None:
-            self.bus.release()
-            self.bus = None
+        bus, self.bus = self.bus, None
+        if bus is not None:
+            try:
+                bus.release()
+            except Exception:  # noqa: BLE001 - closing must not raise
+                pass
+
+    def _failed(self, reason: str) -> bool:
+        self.fault = reason
+        return False
 
     def write_volts(self, volts: float) -> bool:
+        try:
+            return self._write_volts(volts)
+        except Exception as exc:  # noqa: BLE001 - a last line of defence: a bug is a fault
+            return self._failed(f"{type(exc).__name__}: {exc}")
+
+    def _write_volts(self, volts: float) -> bool:
         bus = self.bus
         if bus is None:
-            self.fault = "not open"
-            return False
+            return self._failed("not open")
         raw = self.scale.volts_to_raw(volts)
         self.last_raw = raw
-        word = self.codec.encode(raw)[0]
-        if self.write_multiple:
-            rr, reason = bus.request("write_registers", self.address, self.unit, values=[word])
-        else:
-            rr, reason = bus.request("write_register", self.address, self.unit, value=word)
-        if rr is None:
-            self.fault = reason
-            return False
+        req = self.write_req
+        req.set_word(self.codec.encode(raw)[0])
+        sent = time.monotonic_ns()
+        if self.read_write:
+            bus.shared_fresh = False
+        if not bus.request(req, sent + self.timeout_ns, self.timeout_ms):
+            return self._failed(req.reason)
+        if self.read_write:  # the sensor's registers, for its next read()
+            bus.shared_registers = req.registers
+            bus.shared_stamp_ns = (sent + time.monotonic_ns()) // 2
+            bus.shared_fresh = True
         self.fault = None
         return True
 
     def set_enable(self, on: bool) -> bool:
         if self.enable_kind == "none":
             return True
-        bus = self.bus
-        if bus is None:
-            self.fault = "not open"
-            return False
-        if self.enable_kind == "coil":
-            rr, reason = bus.request("write_coil", self.enable_address, self.unit,
-                                     value=on != self.enable_active_low)
-        else:
-            rr, reason = bus.request("write_register", self.enable_address, self.unit,
-                                     value=self.enable_values[1 if on else 0])
-        if rr is None:
-            self.fault = reason
-            return False
-        self.fault = None
-        return True
+        try:
+            bus = self.bus
+            if bus is None:
+                return self._failed("not open")
+            req = self.enable_req
+            if self.enable_kind == "coil":
+                req.set_coil(on != self.enable_active_low)
+            else:
+                req.set_word(self.enable_values[1 if on else 0])
+            if not bus.request(req, time.monotonic_ns() + self.timeout_ns, self.timeout_ms):
+                return self._failed(req.reason)
+            self.fault = None
+            return True
+        except Exception as exc:  # noqa: BLE001
+            return self._failed(f"{type(exc).__name__}: {exc}")
 
     def _read_input(self, signal: _DigitalInput) -> bool | None:
         if not signal.wired:
             return None
-        if self.bus is None:
-            self.fault = "not open"
+        try:
+            if self.bus is None:
+                self.fault = "not open"
+                return None
+            value, reason = signal.read(self.bus, self.timeout_ms)
+            self.fault = reason or None
+            return value
+        except Exception as exc:  # noqa: BLE001
+            self.fault = f"{type(exc).__name__}: {exc}"
             return None
-        value, reason = signal.read(self.bus, self.unit)
-        self.fault = reason or None
-        return value
 
     def read_fault(self) -> bool | None:
         return self._read_input(self.fault_in)
@@ -782,14 +822,19 @@ class ModbusAnalogOutput(Driver):
         return self._read_input(self.estop_in)
 
     def read_monitor_volts(self) -> float | None:
-        if self.monitor_table == "none":
+        req = self.monitor_req
+        if req is None:
             return None
-        if self.bus is None:
-            self.fault = "not open"
+        try:
+            if self.bus is None:
+                self.fault = "not open"
+                return None
+            if not self.bus.request(req, time.monotonic_ns() + self.timeout_ns,
+                                    self.timeout_ms):
+                self.fault = req.reason
+                return None
+            self.fault = None
+            return self.monitor_scale.raw_to_volts(self.monitor_codec.decode(req.registers))
+        except Exception as exc:  # noqa: BLE001
+            self.fault = f"{type(exc).__name__}: {exc}"
             return None
-        rr, reason = self.bus.request(self.monitor_fn, self.monitor_address, self.unit, count=1)
-        if rr is None:
-            self.fault = reason
-            return None
-        self.fault = None
-        return self.monitor_scale.raw_to_volts(self.monitor_codec.decode(rr.registers))

@@ -12,6 +12,7 @@ from typing import Any
 import pytest
 from ehss_rt.drivers.atos_dhzo import AnalogOutputTransport
 from ehss_rt.drivers.base import FAULT, OK
+from ehss_rt.drivers.crc16 import crc16_modbus
 from ehss_rt.drivers.modbus_io import (
     FORMATS,
     ORDERS,
@@ -20,11 +21,9 @@ from ehss_rt.drivers.modbus_io import (
     ModbusAnalogOutput,
     ModbusPositionSensor,
     RegisterCodec,
-    crc16,
     decode_registers,
     encode_value,
     parse_endpoint,
-    rtu_frame_ok,
 )
 from hypothesis import given
 from hypothesis import strategies as st
@@ -155,10 +154,8 @@ def test_analog_polarity() -> None:
 
 def test_crc16() -> None:
     frame = bytes.fromhex("01030000000305cb")  # read 3 holding registers from unit 1
-    assert crc16(frame[:-2]) == 0xCB05
-    assert rtu_frame_ok(frame)
-    assert not rtu_frame_ok(frame[:-1] + b"\x00")
-    assert not rtu_frame_ok(b"\x01\x03")
+    assert crc16_modbus(frame[:-2]) == 0xCB05
+    assert crc16_modbus(frame, 0, 6) == int.from_bytes(frame[6:], "little")
 
 
 def test_parse_endpoint() -> None:
@@ -299,16 +296,15 @@ def test_no_hidden_retries(tmp_path: Path) -> None:
         cfg = srv.client_cfg("sensor.timeout_ms=30")
         with _sensor(cfg) as sensor:
             bus = sensor.bus
-            assert bus is not None and bus.client.retries == 0
+            assert bus is not None
             sent: list[bytes] = []
-            trace = bus.client.transaction.trace_packet
+            send = bus.link._send
 
-            def counting(sending: bool, data: bytes) -> bytes:
-                if sending:
-                    sent.append(bytes(data))
-                return trace(sending, data)
+            def counting(data: memoryview) -> int:
+                sent.append(bytes(data))
+                return send(data)
 
-            bus.client.transaction.trace_packet = counting
+            bus.link._send = counting  # type: ignore[method-assign]
             for n in range(1, 4):
                 assert sensor.read().status == FAULT
                 assert len(sent) == n  # one request per read, timed out, not resent
