@@ -290,6 +290,10 @@ def parse_rtu(req: Request, buf: bytes | bytearray | memoryview, n: int) -> int:
         if not skipped:
             skipped = req.reason.replace("bad response: ", "")
         i += length
+    first = rtu_frame_len(buf, 0, n) if n >= 4 and buf[0] != unit else 0
+    if not skipped and 4 <= first <= n and \
+            crc16_modbus(buf, 0, first - 2) == buf[first - 2] | (buf[first - 1] << 8):
+        skipped = f"unit {buf[0]} answering unit {unit}"
     if skipped:
         req.reason = f"bad response: skipped a frame that does not answer ({skipped})"
     elif crc_errors:

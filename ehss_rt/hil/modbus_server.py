@@ -24,7 +24,14 @@ answer; the module's watchdog, if armed, runs out), exception = every request an
 exception 4, garbage = every answer corrupted (bad CRC on RTU, bad MBAP on TCP), exit = the
 module loses power: its outputs fall to 0 V / off and the process exits (the client sees a
 disconnect), burnout = the position reads the sensor's
-first burnout code).
+first burnout code; and four that test a client's reply checks -- late = every answer
+leaves 1.5 x the client's timeout after its request (the request itself takes effect at
+once), trickle = every answer is sent byte by byte, spread over 2 x the timeout, wrong_fc =
+a read is answered with a well-formed function-6 echo and a write with a function-4 read
+reply, empty = a read is answered with a well-formed reply with byte count 0).
+
+Function codes: 1-6, 15, 16 and 23 (read/write multiple registers: a coupler that takes
+the valve reference and returns the position in one request, ``[valve.modbus] read_write``).
 """
 
 from __future__ import annotations
@@ -37,21 +44,28 @@ import math
 import os
 import select
 import signal
+import socket
 import sys
 import threading
 import time
 import tty
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TextIO
 
 from ehss_rt.config import ConfigError
+from ehss_rt.drivers.crc16 import crc16_modbus
 from ehss_rt.drivers.modbus_io import AnalogScale, LinearScale, RegisterCodec
 from ehss_rt.hil.core import RealTimePlant
 
-FAULT_KINDS = ("stop", "exception", "garbage", "exit", "burnout")
+FAULT_KINDS = ("stop", "exception", "garbage", "exit", "burnout", "late", "trickle",
+               "wrong_fc", "empty")
+WIRE_KINDS = ("late", "trickle")  # shaped on the way out, by the bridge in front of the server
 
-FC_READ = {1: "c", 2: "d", 3: "h", 4: "i"}
-FC_WRITE = {5: "c", 15: "c", 6: "h", 16: "h"}
+FC_READ = {1: "c", 2: "d", 3: "h", 4: "i", 23: "h"}
+FC_WRITE = {5: "c", 15: "c", 6: "h", 16: "h", 23: "h"}
+READ_REPLIES = (1, 2, 3, 4, 23)
+ECHO_REPLIES = (5, 6, 15, 16)
 BLOCKS = ("c", "d", "h", "i")  # pymodbus SimDevice's 4-block order
 TABLE_BLOCK = {"input": "i", "holding": "h", "coil": "c", "discrete_input": "d"}
 
@@ -153,6 +167,9 @@ class PlantModbus:
                           lambda signum, frame: setattr(self, "fault", (kind, float("-inf"))))
         self.t_ready = time.monotonic()
         self.rtu = False  # set by the entry point: garbage breaks the CRC on RTU
+        timeout_s = max(sensor["timeout_ms"], ao["timeout_ms"]) * 1e-3
+        self.late_s = 1.5 * timeout_s
+        self.trickle_s = 2.0 * timeout_s
         self.received: TextIO | None = None
         if options.get("received"):
             self.received = open(options["received"], "a", buffering=1)  # noqa: SIM115
@@ -239,7 +256,42 @@ class PlantModbus:
             if self.rtu:
                 return data[:-1] + bytes([data[-1] ^ 0xFF])  # break the CRC
             return data[:2] + b"\xde\xad" + data[4:]  # MBAP protocol id must be 0
+        if kind in ("wrong_fc", "empty") and data:
+            return self._rewrite(kind, data)
         return data
+
+    def _rewrite(self, kind: str, data: bytes) -> bytes:
+        """A well-formed reply that does not answer the request (framing kept valid)."""
+        head, pdu = (data[:1], data[1:-2]) if self.rtu else (data[:7], data[7:])
+        if len(pdu) < 2:
+            return data
+        fc = pdu[0]
+        if kind == "empty":
+            if fc not in READ_REPLIES:
+                return data
+            pdu = bytes((fc, 0))
+        elif fc in READ_REPLIES:  # a write echo answering a read
+            value = pdu[2:4] if len(pdu) >= 4 else b"\x00\x00"
+            pdu = b"\x06\x00\x00" + value
+        elif fc in ECHO_REPLIES:  # a read reply acknowledging a write
+            pdu = b"\x04\x02" + pdu[3:5]
+        else:
+            return data
+        if self.rtu:
+            frame = head + pdu
+            crc = crc16_modbus(frame)
+            return frame + bytes((crc & 0xFF, crc >> 8))
+        return head[:4] + (len(pdu) + 1).to_bytes(2, "big") + head[6:7] + pdu
+
+    def shape(self, data: bytes) -> list[tuple[float, bytes]]:
+        """The wire faults: (seconds after the chunk arrived, bytes) for an outgoing chunk."""
+        kind = self.fault_now()
+        if kind == "late":
+            return [(self.late_s, data)]
+        if kind == "trickle" and data:
+            gap = self.trickle_s / len(data)
+            return [((i + 1) * gap, data[i:i + 1]) for i in range(len(data))]
+        return [(0.0, data)]
 
     # -- the plant behind the registers -------------------------------------------------------
 
@@ -345,32 +397,83 @@ class PlantModbus:
 # --------------------------------------------------------------------------------------------
 
 
-class PtyBridge:
-    """Controller <-> pty A master ==copy== pty B master <-> pymodbus serial server."""
+Shape = Callable[[bytes], list[tuple[float, bytes]]]
 
-    def __init__(self) -> None:
-        self.master_a, self.slave_a = os.openpty()
-        self.master_b, self.slave_b = os.openpty()
-        for fd in (self.slave_a, self.slave_b):
-            tty.setraw(fd)  # no echo, no line editing: bytes pass as they are
-        self.endpoint = os.ttyname(self.slave_a)
-        self.server_port = os.ttyname(self.slave_b)
+
+class _Bridge:
+    """Copies bytes between the controller and the pymodbus server in a thread; what the
+    server sends may be shaped on the way (``shape``: pieces and when they leave, after the
+    chunk arrived, each never before the previous one) -- the late and trickle faults."""
+
+    def __init__(self, shape: Shape | None) -> None:
+        self.shape = shape
+        self.peer: dict[int, int] = {}  # fd -> the fd its bytes go to
+        self.from_server: set[int] = set()
+        self.pending: list[tuple[float, int, bytes]] = []  # (when, to fd, bytes), in order
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="pty-bridge", daemon=True)
+        self._thread = threading.Thread(target=self._run, name="modbus-bridge", daemon=True)
 
     def start(self) -> None:
         self._thread.start()
 
+    def pair(self, controller: int, server: int) -> None:
+        self.peer[controller] = server
+        self.peer[server] = controller
+        self.from_server.add(server)
+
+    def unpair(self, fd: int) -> None:
+        other = self.peer.pop(fd, None)
+        if other is not None:
+            self.peer.pop(other, None)
+        self.from_server.discard(fd)
+        self.from_server.discard(other if other is not None else -1)
+
+    def _listeners(self) -> list[int]:
+        return []
+
+    def _accept(self, fd: int) -> None:
+        pass
+
+    def _closed(self, fd: int) -> None:
+        pass
+
+    def _forward(self, fd: int, data: bytes) -> None:
+        to = self.peer[fd]
+        if fd not in self.from_server or self.shape is None:
+            os.write(to, data)
+            return
+        now = time.monotonic()
+        last = self.pending[-1][0] if self.pending else now
+        for offset, piece in self.shape(data):
+            last = max(now + offset, last)
+            self.pending.append((last, to, piece))
+
+    def _flush(self) -> float:
+        """Send what is due; the time to the next piece (at most 0.1 s)."""
+        now = time.monotonic()
+        while self.pending and self.pending[0][0] <= now:
+            _, to, piece = self.pending.pop(0)
+            with contextlib.suppress(OSError):
+                os.write(to, piece)
+        return min(0.1, self.pending[0][0] - now) if self.pending else 0.1
+
     def _run(self) -> None:
-        a, b = self.master_a, self.master_b
-        other = {a: b, b: a}
         while not self._stop.is_set():
+            wait = self._flush()
             try:
-                ready, _, _ = select.select([a, b], [], [], 0.1)
+                fds = [*self._listeners(), *self.peer]
+                ready, _, _ = select.select(fds, [], [], max(0.0, wait))
                 for fd in ready:
+                    if fd in self._listeners():
+                        self._accept(fd)
+                        continue
+                    if fd not in self.peer:
+                        continue
                     data = os.read(fd, 4096)
                     if data:
-                        os.write(other[fd], data)
+                        self._forward(fd, data)
+                    else:
+                        self._closed(fd)
             except OSError:
                 if self._stop.is_set():
                     return
@@ -379,9 +482,66 @@ class PtyBridge:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=1.0)
+
+
+class PtyBridge(_Bridge):
+    """Controller <-> pty A master ==copy== pty B master <-> pymodbus serial server."""
+
+    def __init__(self, shape: Shape | None = None) -> None:
+        super().__init__(shape)
+        self.master_a, self.slave_a = os.openpty()
+        self.master_b, self.slave_b = os.openpty()
+        for fd in (self.slave_a, self.slave_b):
+            tty.setraw(fd)  # no echo, no line editing: bytes pass as they are
+        self.endpoint = os.ttyname(self.slave_a)
+        self.server_port = os.ttyname(self.slave_b)
+        self.pair(self.master_a, self.master_b)
+
+    def _closed(self, fd: int) -> None:
+        time.sleep(0.001)  # a pty master reads EOF while its slave is closed: wait for it
+
+    def close(self) -> None:
+        super().close()
         for fd in (self.master_a, self.slave_a, self.master_b, self.slave_b):
             with contextlib.suppress(OSError):
                 os.close(fd)
+
+
+class TcpBridge(_Bridge):
+    """Controller <-> this listening socket ==copy== the pymodbus TCP server (only in front
+    of a server with a wire fault: late or trickled answers)."""
+
+    def __init__(self, host: str, port: int, shape: Shape) -> None:
+        super().__init__(shape)
+        self.listener = socket.create_server((host, port))
+        self.host, self.port = self.listener.getsockname()[:2]
+        self.server_address: tuple[str, int] = ("127.0.0.1", 0)
+        self.socks: dict[int, socket.socket] = {}
+
+    def _listeners(self) -> list[int]:
+        return [self.listener.fileno()]
+
+    def _accept(self, fd: int) -> None:
+        conn, _ = self.listener.accept()
+        upstream = socket.create_connection(self.server_address, timeout=5.0)
+        for sock in (conn, upstream):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            self.socks[sock.fileno()] = sock
+        self.pair(conn.fileno(), upstream.fileno())
+
+    def _closed(self, fd: int) -> None:
+        other = self.peer.get(fd)
+        self.unpair(fd)
+        for f in (fd, other):
+            sock = self.socks.pop(f, None) if f is not None else None
+            if sock is not None:
+                sock.close()
+
+    def close(self) -> None:
+        super().close()
+        for sock in (*self.socks.values(), self.listener):
+            with contextlib.suppress(OSError):
+                sock.close()
 
 
 # --------------------------------------------------------------------------------------------
@@ -428,18 +588,23 @@ async def _serve(cfg: dict[str, Any], options: dict[str, Any], rtu: bool) -> int
     registers = PlantModbus(cfg, plant, options)
     registers.rtu = rtu
     devices = registers.devices(_sensor_status(cfg))
-    bridge: PtyBridge | None = None
+    bridge: PtyBridge | TcpBridge | None = None
     server: Any
+    wire_fault = registers.fault is not None and registers.fault[0] in WIRE_KINDS
+    shape = registers.shape if wire_fault else None
+    host, port = options.get("host") or "127.0.0.1", int(options.get("port") or 0)
     if rtu:
-        bridge = PtyBridge()
+        bridge = PtyBridge(shape)
         ao = cfg["valve"]["modbus"]
         server = ModbusSerialServer(devices, port=bridge.server_port,
                                     baudrate=ao["baudrate"], bytesize=ao["bytesize"],
                                     parity=ao["parity"], stopbits=ao["stopbits"],
                                     trace_packet=registers.trace_packet)
     else:
-        server = ModbusTcpServer(devices, address=(options.get("host") or "127.0.0.1",
-                                                   int(options.get("port") or 0)),
+        if shape is not None:
+            bridge = TcpBridge(host, port, shape)
+            host, port = "127.0.0.1", 0
+        server = ModbusTcpServer(devices, address=(host, port),
                                  trace_packet=registers.trace_packet)
     _prefer_the_server(rtu)
     loop = asyncio.get_running_loop()
@@ -451,12 +616,17 @@ async def _serve(cfg: dict[str, Any], options: dict[str, Any], rtu: bool) -> int
         plant.set_enabled(True)
     try:
         await server.serve_forever(background=True)
-        if bridge is not None:
+        if rtu:
+            assert isinstance(bridge, PtyBridge)
             bridge.start()
             endpoint = bridge.endpoint
         else:
             host, port = server.transport.sockets[0].getsockname()[:2]
             endpoint = f"{host}:{port}"
+            if isinstance(bridge, TcpBridge):
+                bridge.server_address = (host, port)
+                bridge.start()
+                endpoint = f"{bridge.host}:{bridge.port}"
         registers.t_ready = time.monotonic()
         print(json.dumps({"ready": True, "protocol": "modbus-rtu" if rtu else "modbus-tcp",
                           "endpoint": endpoint}), flush=True)
