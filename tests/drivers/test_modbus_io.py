@@ -251,63 +251,91 @@ def test_status_register_fault(table: str, address: int, tmp_path: Path) -> None
             assert sensor.read().status == OK
 
 
-FAULT_REASONS = {
-    "stop": "timeout: no response within",
-    "exception": "modbus exception 4 (server device failure)",
-    "exit": "disconnected",
-    "burnout": "burnout code",
+# kind -> (the sensor's reason, the output module's write's reason; None: the write is fine)
+FAULT_REASONS: dict[str, tuple[dict[str, str], dict[str, str] | None]] = {
+    "stop": ({"tcp": "timeout: no response within", "rtu": "timeout: no response within"},
+             {"tcp": "timeout", "rtu": "timeout"}),
+    "exception": ({"tcp": "modbus exception 4 (server device failure)",
+                   "rtu": "modbus exception 4 (server device failure)"},
+                  {"tcp": "modbus exception 4", "rtu": "modbus exception 4"}),
+    "garbage": ({"tcp": "bad response: malformed frame", "rtu": "bad response: CRC error"},
+                {"tcp": "bad response: malformed frame", "rtu": "bad response: CRC error"}),
+    "exit": ({"tcp": "disconnected", "rtu": "disconnected"},
+             {"tcp": "disconnected", "rtu": "disconnected"}),
+    "burnout": ({"tcp": "burnout code", "rtu": "burnout code"}, None),
+    "late": ({"tcp": "timeout", "rtu": "timeout"}, {"tcp": "timeout", "rtu": "timeout"}),
+    "trickle": ({"tcp": "timeout", "rtu": "timeout"}, {"tcp": "timeout", "rtu": "timeout"}),
+    # the TCP map has the position in input registers (FC 4), the RTU map in holding (FC 3)
+    "wrong_fc": ({"tcp": "function code 6 answering 4", "rtu": "function code 6 answering 3"},
+                 {"tcp": "function code 4 answering 6", "rtu": "function code 4 answering 6"}),
+    "empty": ({"tcp": "byte count 0", "rtu": "byte count 0"}, None),
 }
 
 
 @pytest.mark.parametrize("mode", ["tcp", "rtu"])
-@pytest.mark.parametrize("kind", ["stop", "exception", "garbage", "exit", "burnout"])
+@pytest.mark.parametrize("kind", list(FAULT_REASONS))
 def test_fault_gives_fault_sample(mode: str, kind: str, tmp_path: Path) -> None:
     at = 0.5 if kind == "exit" else 0.0
     with PlantServer(mode, tmp_path, fault=f"{kind}@{at}") as srv:
         # (the watchdog is armed in open(), which a fault from t = 0 would already refuse)
-        cfg = srv.client_cfg("sensor.timeout_ms=50", "valve.modbus.timeout_ms=50",
+        timeout_ms = 50.0
+        cfg = srv.client_cfg(f"sensor.timeout_ms={timeout_ms}",
+                             f"valve.modbus.timeout_ms={timeout_ms}",
                              "valve.modbus.watchdog.address=-1")
         sensor, ao = _sensor(cfg), _ao(cfg)
         sensor.open()
         ao.open()
+        bound_s = 1.5 * timeout_ms * 1e-3 + 0.05  # the contract's bound, on a loaded machine
         try:
             if kind == "exit":
                 assert sensor.read().status == OK
                 srv.proc.wait(timeout=10)  # type: ignore[union-attr]
+            t0 = time.monotonic()
             sample = sensor.read()
+            assert time.monotonic() - t0 <= bound_s
             assert sample.status == FAULT
-            if kind == "garbage":
-                expected = "bad response: CRC error" if mode == "rtu" else (
-                    "bad response: malformed frame")
-            else:
-                expected = FAULT_REASONS[kind]
-            assert expected in sample.reason
-            if kind != "burnout":  # the same failure reaches the output module
+            read_reason, write_reason = FAULT_REASONS[kind]
+            assert read_reason[mode] in sample.reason, sample.reason
+            if write_reason is not None:  # the same failure reaches the output module
+                t0 = time.monotonic()
                 assert ao.write_volts(1.0) is False
-                assert ao.fault is not None and expected.split(" (")[0] in ao.fault
+                assert time.monotonic() - t0 <= bound_s
+                assert ao.fault is not None and write_reason[mode] in ao.fault, ao.fault
+            if kind != "burnout":
                 assert ao.read_monitor_volts() is None
         finally:
             sensor.close()
             ao.close()  # and closing after any failure does not raise either
 
 
-def test_no_hidden_retries(tmp_path: Path) -> None:
-    with PlantServer("tcp", tmp_path, fault="stop@0") as srv:
-        cfg = srv.client_cfg("sensor.timeout_ms=30")
-        with _sensor(cfg) as sensor:
-            bus = sensor.bus
-            assert bus is not None
-            sent: list[bytes] = []
-            send = bus.link._send
+FC23_SETS = ('sensor.table="holding"', "sensor.address=10", "valve.modbus.read_write=true")
+
+
+def test_fc23_against_the_plant_server(tmp_path: Path) -> None:
+    with PlantServer("tcp", tmp_path, sets=FC23_SETS) as srv:
+        cfg = srv.client_cfg(*FC23_SETS)
+        with _sensor(cfg) as sensor, _ao(cfg) as ao:
+            assert sensor.read().status == OK  # its own FC 3 read first
+            assert ao.set_enable(True)
+            sends = []
+            send = ao.bus.link._send  # type: ignore[union-attr]
 
             def counting(data: memoryview) -> int:
-                sent.append(bytes(data))
+                sends.append(bytes(data))
                 return send(data)
 
-            bus.link._send = counting  # type: ignore[method-assign]
-            for n in range(1, 4):
-                assert sensor.read().status == FAULT
-                assert len(sent) == n  # one request per read, timed out, not resent
+            ao.bus.link._send = counting  # type: ignore[union-attr,method-assign]
+            for _ in range(20):
+                assert ao.write_volts(3.0), ao.fault
+                sample = sensor.read()
+                assert sample.status == OK, sample.reason
+            assert len(sends) == 20 and all(s[7] == 23 for s in sends)  # one FC 23 per cycle
+            assert sample.position_m == pytest.approx(cfg["plant"]["initial_position_m"],
+                                                      abs=0.01)
+            assert ao.read_monitor_volts() == pytest.approx(3.0, abs=2 * ao.scale.lsb_v)
+            assert ao.set_enable(False)
+        got = [(round(v, 3), en) for _, v, en in srv.rows()]
+        assert (3.0, True) in got
 
 
 def test_output_module_round_trip(tmp_path: Path) -> None:
