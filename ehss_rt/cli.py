@@ -86,8 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     idn.add_argument("--json", action="store_true")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
-    flt.add_argument("--paths", default="sim,modbus-tcp,serial,can",
-                     help="comma-separated: sim, modbus-tcp, serial, can")
+    flt.add_argument("--paths", default="sim,modbus-tcp,modbus-rtu,serial,can",
+                     help="comma-separated: sim, modbus-tcp, modbus-rtu, serial, can")
     return parser
 
 

@@ -27,6 +27,11 @@ SENSOR_KINDS = ("dropout", "freeze", "spike", "nan", "current_out_of_range", "no
 VALVE_KINDS = ("valve_write_failure",)
 LOOP_KINDS = ("overrun_storm",)
 KINDS = SENSOR_KINDS + VALVE_KINDS + LOOP_KINDS
+# Made on the wire by a Modbus HIL server (what is under test is the driver's reply checks
+# and total deadlines), only on the Modbus paths: a reply 1.5x the timeout late, a
+# well-formed reply with another function code, a read reply with no data, a reply trickled
+# byte by byte over 2x the timeout.
+PROTOCOL_KINDS = ("late_reply", "wrong_fc_reply", "empty_reply", "trickled_reply")
 TRIGGER = "trigger"  # internal: tell a HIL server to misbehave now
 
 # What the supervisor is expected to report for each injected fault. A device that dies
@@ -42,6 +47,11 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     "disconnect": ("sensor_fault", "valve_fault"),
     "valve_write_failure": ("valve_fault",),
     "overrun_storm": ("overrun",),
+    # whichever request of the cycle meets the bad reply first: the sensor's or the valve's
+    "late_reply": ("sensor_fault", "valve_fault"),
+    "wrong_fc_reply": ("sensor_fault", "valve_fault"),
+    "empty_reply": ("sensor_fault", "valve_fault"),
+    "trickled_reply": ("sensor_fault", "valve_fault"),
 }
 
 # NAMUR NE43: a 4-20 mA signal at or below 3.6 mA is a failure (a broken wire reads ~0..2 mA).
@@ -254,7 +264,8 @@ def work_injector_for(specs: list[FaultSpec], cfg: dict[str, Any]) -> Any:
 # -- the matrix ---------------------------------------------------------------------------
 
 PATHS = {"sim": "bench-sim.toml", "modbus-tcp": "hil-modbus-tcp.toml",
-         "serial": "hil-serial.toml", "can": "hil-can.toml"}
+         "serial": "hil-serial.toml", "can": "hil-can.toml",
+         "modbus-rtu": "hil-modbus-rtu.toml"}
 
 # Where a HIL path can produce the fault for real, the server does it (KIND@T on its command
 # line); everything else goes through the driver wrapper.
@@ -263,7 +274,14 @@ SERVER_FAULTS = {
     ("serial", "disconnect"): "exit",
     ("can", "disconnect"): "exit",
     ("serial", "current_out_of_range"): "ne43",
+    **{(path, kind): server for path in ("modbus-tcp", "modbus-rtu")
+       for kind, server in zip(PROTOCOL_KINDS, ("late", "wrong_fc", "empty", "trickle"),
+                               strict=True)},
 }
+# The paths that run the protocol rows; modbus-rtu runs only them (the other faults reach
+# the loop the same way as over TCP).
+PROTOCOL_PATHS = ("modbus-tcp", "modbus-rtu")
+PROTOCOL_ONLY = ("modbus-rtu",)
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
 
@@ -272,8 +290,13 @@ RUN_S = 2.5
 
 
 def matrix_cases(paths: list[str]) -> list[tuple[str, str]]:
-    return [(path, kind) for path in paths for kind in KINDS
-            if (path, kind) not in NOT_APPLICABLE]
+    cases = []
+    for path in paths:
+        kinds = () if path in PROTOCOL_ONLY else KINDS
+        if path in PROTOCOL_PATHS:
+            kinds += PROTOCOL_KINDS
+        cases += [(path, kind) for kind in kinds if (path, kind) not in NOT_APPLICABLE]
+    return cases
 
 
 def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict[str, Any]:

@@ -374,3 +374,18 @@ def test_timestamps_are_monotonic(tmp_path: Path) -> None:
             time.sleep(0.001)
         assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
 
+
+
+@pytest.mark.parametrize("kind", ["late_reply", "wrong_fc_reply", "empty_reply",
+                                  "trickled_reply"])
+def test_fault_matrix_protocol_rows_over_rtu(kind: str, tmp_path: Path) -> None:
+    """The matrix's Modbus RTU rows (the TCP rows run with the whole matrix in tests/hil):
+    the server misbehaves on the wire at 1 s, the loop trips on the driver's fault and the
+    valve -- the module itself, as the server saw it -- ends at 0 V, disabled."""
+    from ehss_rt.faults import matrix_cases, run_case
+
+    assert ("modbus-rtu", kind) in matrix_cases(["modbus-rtu"])
+    row = run_case("modbus-rtu", kind, tmp_path)
+    assert "error" not in row, row
+    assert row["pass"], row
+    assert row["server_final_volts"] == 0.0
