@@ -12,7 +12,17 @@ p50 / p99, back to back, beside the floor the protocol sets --
   measured in the same run --
 
 and the highest loop rate (from a list) that a paced read + write loop holds with under 1 %
-overruns. Prints one JSON document.
+overruns. In the same run, beside the drivers:
+
+* ``old_pymodbus``: the same requests through pymodbus's sync client (what the drivers used
+  before their own request/reply path), against the same server -- the cost of the added
+  checks is ``ratio_new_over_old``;
+* ``fc23`` (TCP): config/hil-modbus-tcp-fc23.toml, one FC 23 request per cycle;
+* ``blocking``: the worst time one call blocked against a server that stops answering,
+  answers late, trickles its answer or garbles it (``--fault``), driver and pymodbus client
+  side by side, as a multiple of the timeout.
+
+Prints one JSON document. Figures from a shared, loaded VM are noisy: compare within a run.
 
     .venv/bin/python tools/bench_modbus.py [--n 2000] [--seconds 2] [--priority 0]
 """
@@ -21,7 +31,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import functools
 import json
+import logging
 import math
 import multiprocessing as mp
 import os
@@ -61,12 +73,12 @@ def stats_us(ns: list[int]) -> dict[str, float]:
 
 
 class Server:
-    def __init__(self, protocol: str, config: Path) -> None:
+    def __init__(self, protocol: str, config: Path, *args: str) -> None:
         import subprocess
 
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ehss_rt.cli", "plant-server", "--protocol", protocol,
-             str(config)], stdout=subprocess.PIPE, text=True, cwd=REPO)
+             str(config), *args], stdout=subprocess.PIPE, text=True, cwd=REPO)
         assert self.proc.stdout is not None
         self.endpoint = json.loads(self.proc.stdout.readline())["endpoint"]
 
@@ -75,8 +87,9 @@ class Server:
         self.proc.wait(timeout=10)
 
 
-def drivers_for(config: Path, endpoint: str) -> tuple[dict[str, Any], Any, Any]:
-    cfg = load_config(config)
+def drivers_for(config: Path, endpoint: str, sets: tuple[str, ...] = ()
+                ) -> tuple[dict[str, Any], Any, Any]:
+    cfg = load_config(config, list(sets))
     cfg["sensor"] = _substitute(cfg["sensor"], endpoint)
     cfg["valve"] = _substitute(cfg["valve"], endpoint)
     return cfg, ModbusPositionSensor(cfg["sensor"], cfg), AtosDhzoValve(cfg["valve"], cfg)
@@ -188,11 +201,129 @@ def tcp_floor(n: int) -> dict[str, Any]:
         proc.join(timeout=5)
 
 
+# -- the old path: pymodbus's sync client, the same requests -------------------------------
+
+
+def pymodbus_client(cfg: dict[str, Any], endpoint: str, timeout_s: float) -> Any:
+    from pymodbus.client import ModbusSerialClient, ModbusTcpClient
+
+    logging.getLogger("pymodbus.logging").setLevel(logging.CRITICAL)  # its timeouts, on stderr
+    s = cfg["sensor"]
+    if s["mode"] == "tcp":
+        host, port = endpoint.rsplit(":", 1)
+        client: Any = ModbusTcpClient(host, port=int(port), timeout=timeout_s, retries=0)
+        client.connect()
+        client.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    else:
+        client = ModbusSerialClient(endpoint, baudrate=s["baudrate"], bytesize=s["bytesize"],
+                                    parity=s["parity"], stopbits=s["stopbits"],
+                                    timeout=timeout_s, retries=0)
+        client.connect()
+    return client
+
+
+def old_requests(cfg: dict[str, Any], client: Any) -> tuple[Any, Any]:
+    """read(), write() as the drivers made them through pymodbus (one request each)."""
+    s, ao = cfg["sensor"], cfg["valve"]["modbus"]
+    count = ModbusPositionSensor(s, cfg).count
+    read_fn = getattr(client, f"read_{s['table']}_registers")
+
+    def read() -> bool:
+        try:
+            return not read_fn(s["address"], count=count, device_id=s["unit"]).isError()
+        except Exception:  # noqa: BLE001 - pymodbus raises on timeouts
+            return False
+
+    def write(word: int) -> bool:
+        try:
+            return not client.write_register(ao["address"], word & 0xFFFF,
+                                             device_id=ao["unit"]).isError()
+        except Exception:  # noqa: BLE001
+            return False
+
+    return read, write
+
+
+def measure_old(cfg: dict[str, Any], endpoint: str, n: int) -> dict[str, Any]:
+    client = pymodbus_client(cfg, endpoint, cfg["sensor"]["timeout_ms"] * 1e-3)
+    read, write = old_requests(cfg, client)
+    perf = time.perf_counter_ns
+    reads, writes, faults = [], [], 0
+    for _ in range(min(n, 200)):
+        read()
+        write(0)
+    for _ in range(n):
+        t0 = perf()
+        ok_r = read()
+        t1 = perf()
+        ok_w = write(0)
+        writes.append(perf() - t1)
+        reads.append(t1 - t0)
+        faults += (not ok_r) + (not ok_w)
+    client.close()
+    return {"read_us": stats_us(reads), "write_us": stats_us(writes),
+            "cycle_us": stats_us([r + w for r, w in zip(reads, writes, strict=True)]),
+            "faults": faults}
+
+
+BLOCKING_FAULTS = ("stop", "late", "trickle", "garbage")
+BLOCKING_TIMEOUT_MS = 20.0
+
+
+def blocking(mode: str, calls: int) -> dict[str, Any]:
+    """Worst blocking time of each call against a misbehaving server, / its timeout."""
+    from ehss_rt.drivers.modbus_io import ModbusAnalogOutput
+
+    config = REPO / "config" / f"hil-modbus-{mode}.toml"
+    t = BLOCKING_TIMEOUT_MS
+    sets = (f"sensor.timeout_ms={t}", f"valve.modbus.timeout_ms={t}",
+            "valve.modbus.watchdog.address=-1")
+    out: dict[str, Any] = {"timeout_ms": t, "calls": calls}
+    for fault in BLOCKING_FAULTS:
+        args = ["--fault", f"{fault}@0"]
+        for s in sets:
+            args += ["--set", s]
+        server = Server(f"modbus-{mode}", config, *args)
+        row: dict[str, Any] = {}
+        try:
+            cfg, sensor, _ = drivers_for(config, server.endpoint, sets)
+            ao = ModbusAnalogOutput(cfg["valve"]["modbus"], cfg)
+            worst = {"read": 0, "write_volts": 0, "set_enable": 0, "read_monitor_volts": 0}
+            calls_of = (("read", sensor.read),
+                        ("write_volts", functools.partial(ao.write_volts, 0.0)),
+                        ("set_enable", functools.partial(ao.set_enable, False)),
+                        ("read_monitor_volts", ao.read_monitor_volts))
+            with sensor, ao:
+                for _ in range(calls):
+                    for name, call in calls_of:
+                        t0 = time.perf_counter_ns()
+                        call()
+                        worst[name] = max(worst[name], time.perf_counter_ns() - t0)
+            row = {f"{k}_max_ms": round(v * 1e-6, 2) for k, v in worst.items()}
+            row["worst_over_timeout"] = round(max(worst.values()) * 1e-6 / t, 2)
+            client = pymodbus_client(cfg, server.endpoint, t * 1e-3)
+            read, write = old_requests(cfg, client)
+            old = 0
+            for _ in range(calls):
+                for call in (read, functools.partial(write, 0)):
+                    t0 = time.perf_counter_ns()
+                    call()
+                    old = max(old, time.perf_counter_ns() - t0)
+            client.close()
+            row["old_pymodbus_max_ms"] = round(old * 1e-6, 2)
+            row["old_pymodbus_over_timeout"] = round(old * 1e-6 / t, 2)
+        finally:
+            server.stop()
+        out[fault] = row
+    return out
+
+
 # -- main -----------------------------------------------------------------------------------
 
 
-def bench_path(mode: str, n: int, seconds: float) -> dict[str, Any]:
-    config = REPO / "config" / f"hil-modbus-{mode}.toml"
+def bench_path(mode: str, n: int, seconds: float, config: Path | None = None,
+               old: bool = True) -> dict[str, Any]:
+    config = config or REPO / "config" / f"hil-modbus-{mode}.toml"
     server = Server(f"modbus-{mode}", config)
     try:
         cfg, sensor, valve = drivers_for(config, server.endpoint)
@@ -203,7 +334,14 @@ def bench_path(mode: str, n: int, seconds: float) -> dict[str, Any]:
                                    "config_rate_hz": cfg["loop"]["rate_hz"]}
             out.update(measure_driver(sensor, valve, n))
             out.update(sustained_rate(sensor, valve, seconds))
-        out["floor"] = rtu_floor(cfg) if mode == "rtu" else tcp_floor(n)
+        if old:
+            out["old_pymodbus"] = o = measure_old(cfg, server.endpoint, n)
+            out["ratio_new_over_old"] = {
+                "read_p50": round(out["sensor_read_us"]["p50"] / o["read_us"]["p50"], 3),
+                "write_p50": round(out["valve_write_us"]["p50"] / o["write_us"]["p50"], 3),
+                "cycle_p50": round(out["cycle_us"]["p50"] / o["cycle_us"]["p50"], 3),
+                "cycle_p99": round(out["cycle_us"]["p99"] / o["cycle_us"]["p99"], 3)}
+            out["floor"] = rtu_floor(cfg) if mode == "rtu" else tcp_floor(n)
         return out
     finally:
         server.stop()
@@ -217,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--priority", type=int, default=0,
                         help="SCHED_FIFO priority for this process (0 = none)")
     parser.add_argument("--paths", default="tcp,rtu")
+    parser.add_argument("--blocking-calls", type=int, default=10,
+                        help="calls per fault in the blocking figures (0 = skip them)")
     args = parser.parse_args(argv)
     if args.priority:
         try:
@@ -231,6 +371,14 @@ def main(argv: list[str] | None = None) -> int:
                               "priority": args.priority}
     for mode in [p.strip() for p in args.paths.split(",") if p.strip()]:
         result[mode] = bench_path(mode, args.n, args.seconds)
+        if mode == "tcp":
+            fc23 = bench_path(mode, args.n, args.seconds,
+                              REPO / "config" / "hil-modbus-tcp-fc23.toml", old=False)
+            fc23["cycle_over_two_requests_p50"] = round(
+                fc23["cycle_us"]["p50"] / result[mode]["cycle_us"]["p50"], 3)
+            result["tcp_fc23"] = fc23
+        if args.blocking_calls:
+            result[f"{mode}_blocking"] = blocking(mode, args.blocking_calls)
     print(json.dumps(result, indent=2))
     return 0
 
