@@ -321,6 +321,7 @@ class Link:
         self.buf = bytearray(BUFFER_BYTES)
         self.view = memoryview(self.buf)
         self.tx = bytearray(300)
+        self.txview = memoryview(self.tx)
 
     @property
     def connected(self) -> bool:
@@ -351,11 +352,16 @@ class Link:
     def _before_send(self, deadline_ns: int) -> None:
         pass
 
+    DRAIN_READS_MAX = 64  # a peer that floods the line cannot hold the drain
+
     def _drain(self) -> bool:
-        """Throw away whatever arrived since the last exchange; False when the peer hung up."""
+        """Throw away whatever arrived since the last exchange (a late answer, a duplicate,
+        the rest of a garbled frame); False when the peer hung up."""
         fd = self.fd
         buf = self.buf
-        while select.select((fd,), (), (), 0)[0]:
+        for _ in range(self.DRAIN_READS_MAX):
+            if not select.select((fd,), (), (), 0)[0]:
+                break
             k = self._recv_raw(buf)
             if k == 0:
                 return False
@@ -388,7 +394,7 @@ class Link:
         self._before_send(deadline_ns)
         req.next_send()
         size = self._frame(req)
-        out = memoryview(self.tx)[:size]
+        out = self.txview[:size]
         fd = self.fd
         sent = 0
         while sent < size:

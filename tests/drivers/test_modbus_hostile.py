@@ -405,3 +405,16 @@ def test_scanners_on_memoryviews_and_overlong_n() -> None:
     buf = bytearray(16)
     assert parse_rtu(_fresh(), memoryview(buf), 1000) == PENDING
     assert parse_tcp(Request(1, 3, 0, 1), 0, memoryview(buf), 1000) != REPLY_OK
+
+
+def test_a_flooding_peer_cannot_hold_a_call(mode: str) -> None:
+    """A peer that sends noise without end: the drain and the wait are both bounded."""
+    noise = bytes(range(256)) * 4
+
+    def flood(ex: mp.Exchange) -> mp.Plan:
+        return [(0.0, noise)] * 40
+
+    with Rig(mode, flood) as rig:
+        for _ in range(3):
+            status, reason, _, _ = rig.read()
+            assert status == FAULT, reason

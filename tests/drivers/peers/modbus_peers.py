@@ -247,6 +247,7 @@ class RtuPeer(Peer):
         self.master, self.slave = os.openpty()
         tty.setraw(self.slave)
         tty.setraw(self.master)
+        os.set_blocking(self.master, False)
         self.endpoint = os.ttyname(self.slave)
 
     def _run(self) -> None:
@@ -257,6 +258,8 @@ class RtuPeer(Peer):
                 continue
             try:
                 buf += os.read(self.master, 4096)
+            except BlockingIOError:
+                continue
             except OSError:
                 time.sleep(0.01)  # no one has the slave open
                 continue
@@ -278,7 +281,16 @@ class RtuPeer(Peer):
 
                 plan = self._answer(frame_bytes[0], frame_bytes[1:-2], frame,
                                     lambda a: a[:-1] + bytes([a[-1] ^ 0xFF]))
-                self._send(lambda d: os.write(self.master, d) and None, plan)
+                try:
+                    self._send(self._write, plan)
+                except OSError:
+                    return  # closed under us by stop()
+
+    def _write(self, data: bytes) -> None:
+        try:
+            os.write(self.master, data)
+        except BlockingIOError:
+            pass  # the driver is not reading and the pty is full: a line drops it too
 
     def stop(self) -> None:
         super().stop()
