@@ -14,9 +14,10 @@ p50 / p99, back to back, beside the floor the protocol sets --
 and the highest loop rate (from a list) that a paced read + write loop holds with under 1 %
 overruns. In the same run, beside the drivers:
 
-* ``old_pymodbus``: the same requests through pymodbus's sync client (what the drivers used
-  before their own request/reply path), against the same server -- the cost of the added
-  checks is ``ratio_new_over_old``;
+* ``new_vs_old_pymodbus``: the same read and write through the drivers' request/reply path
+  and through pymodbus's sync client (what the drivers used before), interleaved one by one
+  against the same server -- the end-to-end cost of the added checks is
+  ``ratio_new_over_old``; ``check_cost`` is their CPU time alone;
 * ``fc23`` (TCP): config/hil-modbus-tcp-fc23.toml, one FC 23 request per cycle;
 * ``blocking``: the worst time one call blocked against a server that stops answering,
   answers late, trickles its answer or garbles it (``--fault``), driver and pymodbus client
@@ -245,25 +246,100 @@ def old_requests(cfg: dict[str, Any], client: Any) -> tuple[Any, Any]:
 
 
 def measure_old(cfg: dict[str, Any], endpoint: str, n: int) -> dict[str, Any]:
-    client = pymodbus_client(cfg, endpoint, cfg["sensor"]["timeout_ms"] * 1e-3)
-    read, write = old_requests(cfg, client)
+    """The same read and write through the drivers' own path and through pymodbus, against
+    the same server, so that the machine's drift hits both alike: TCP one of each in turn
+    (two connections); RTU in alternating blocks of 100 (each side locks the port)."""
+    from ehss_rt.drivers.modbus_io import ModbusAnalogOutput
+
     perf = time.perf_counter_ns
-    reads, writes, faults = [], [], 0
-    for _ in range(min(n, 200)):
-        read()
-        write(0)
-    for _ in range(n):
-        t0 = perf()
-        ok_r = read()
-        t1 = perf()
-        ok_w = write(0)
-        writes.append(perf() - t1)
-        reads.append(t1 - t0)
-        faults += (not ok_r) + (not ok_w)
-    client.close()
-    return {"read_us": stats_us(reads), "write_us": stats_us(writes),
-            "cycle_us": stats_us([r + w for r, w in zip(reads, writes, strict=True)]),
-            "faults": faults}
+    rows: dict[str, list[int]] = {"new_read": [], "old_read": [], "new_write": [],
+                                  "old_write": []}
+    faults = {"new": 0, "old": 0}
+    timeout_s = cfg["sensor"]["timeout_ms"] * 1e-3
+    tcp = cfg["sensor"]["mode"] == "tcp"
+    block = 1 if tcp else 100
+    sensor = ModbusPositionSensor(cfg["sensor"], cfg)
+    ao = ModbusAnalogOutput(cfg["valve"]["modbus"], cfg)
+    client = None
+
+    def new_side(count: int, keep: bool) -> None:
+        for _ in range(count):
+            t0 = perf()
+            ok_r = sensor.read().status == OK
+            t1 = perf()
+            ok_w = ao.write_volts(0.0)
+            t2 = perf()
+            if keep:
+                rows["new_read"].append(t1 - t0)
+                rows["new_write"].append(t2 - t1)
+                faults["new"] += (not ok_r) + (not ok_w)
+
+    def old_side(read: Any, write: Any, count: int, keep: bool) -> None:
+        for _ in range(count):
+            t0 = perf()
+            ok_r = read()
+            t1 = perf()
+            ok_w = write(ao.last_raw)
+            t2 = perf()
+            if keep:
+                rows["old_read"].append(t1 - t0)
+                rows["old_write"].append(t2 - t1)
+                faults["old"] += (not ok_r) + (not ok_w)
+
+    warm = 2 if tcp else 1  # blocks (of `block` requests) not kept
+    for k in range(-warm * (200 // block if tcp else 1), n // block):
+        keep = k >= 0
+        if tcp:
+            if client is None:
+                sensor.open()
+                ao.open()
+                client = pymodbus_client(cfg, endpoint, timeout_s)
+                old_rw = old_requests(cfg, client)
+            new_side(block, keep)
+            old_side(*old_rw, block, keep)
+            continue
+        with sensor, ao:
+            new_side(block, keep)
+        client = pymodbus_client(cfg, endpoint, timeout_s)
+        old_side(*old_requests(cfg, client), block, keep)
+        client.close()
+        client = None
+    if client is not None:
+        client.close()
+        sensor.close()
+        ao.close()
+    out: dict[str, Any] = {k: stats_us(v) for k, v in rows.items()}
+    out["faults"] = faults
+    out["ratio_new_over_old"] = {
+        "read_p50": round(out["new_read"]["p50"] / out["old_read"]["p50"], 3),
+        "write_p50": round(out["new_write"]["p50"] / out["old_write"]["p50"], 3),
+        "read_p99": round(out["new_read"]["p99"] / out["old_read"]["p99"], 3),
+        "write_p99": round(out["new_write"]["p99"] / out["old_write"]["p99"], 3)}
+    return out
+
+
+def check_cost() -> dict[str, float]:
+    """CPU time of the reply checks alone (no I/O): scanning a valid reply to a 3-register
+    read, TCP (MBAP + transaction id) and RTU (unit, length, CRC), and the PDU check."""
+    import struct as _struct
+    import timeit
+
+    from ehss_rt.drivers.crc16 import crc16_modbus
+    from ehss_rt.drivers.modbus_wire import READ_HOLDING, Request, parse_rtu, parse_tcp
+
+    req = Request(1, READ_HOLDING, 0, 3)
+    pdu = b"\x03\x06" + _struct.pack(">3H", 1, 2, 3)
+    tcp = _struct.pack(">HHHB", 7, 0, len(pdu) + 1, 1) + pdu
+    rtu = b"\x01" + pdu
+    rtu += _struct.pack("<H", crc16_modbus(rtu))
+    n = 20000
+    return {
+        "pdu_check_us": round(timeit.timeit(lambda: req.check(pdu, 0, len(pdu)), number=n)
+                              / n * 1e6, 2),
+        "tcp_scan_us": round(timeit.timeit(lambda: parse_tcp(req, 7, tcp, len(tcp)),
+                                           number=n) / n * 1e6, 2),
+        "rtu_scan_us": round(timeit.timeit(lambda: parse_rtu(req, rtu, len(rtu)), number=n)
+                             / n * 1e6, 2)}
 
 
 BLOCKING_FAULTS = ("stop", "late", "trickle", "garbage")
@@ -335,12 +411,7 @@ def bench_path(mode: str, n: int, seconds: float, config: Path | None = None,
             out.update(measure_driver(sensor, valve, n))
             out.update(sustained_rate(sensor, valve, seconds))
         if old:
-            out["old_pymodbus"] = o = measure_old(cfg, server.endpoint, n)
-            out["ratio_new_over_old"] = {
-                "read_p50": round(out["sensor_read_us"]["p50"] / o["read_us"]["p50"], 3),
-                "write_p50": round(out["valve_write_us"]["p50"] / o["write_us"]["p50"], 3),
-                "cycle_p50": round(out["cycle_us"]["p50"] / o["cycle_us"]["p50"], 3),
-                "cycle_p99": round(out["cycle_us"]["p99"] / o["cycle_us"]["p99"], 3)}
+            out["new_vs_old_pymodbus"] = measure_old(cfg, server.endpoint, n)
             out["floor"] = rtu_floor(cfg) if mode == "rtu" else tcp_floor(n)
         return out
     finally:
@@ -368,7 +439,7 @@ def main(argv: list[str] | None = None) -> int:
     result: dict[str, Any] = {"host": platform.node(), "cpus": os.cpu_count(),
                               "python": platform.python_version(),
                               "pymodbus": metadata.version("pymodbus"),
-                              "priority": args.priority}
+                              "priority": args.priority, "check_cost": check_cost()}
     for mode in [p.strip() for p in args.paths.split(",") if p.strip()]:
         result[mode] = bench_path(mode, args.n, args.seconds)
         if mode == "tcp":

@@ -44,7 +44,8 @@ def _in_process_final_error(cli: Cli, rate_hz: float) -> float:
     return abs(_summary(proc)["final_error_m"])
 
 
-@pytest.mark.parametrize("mode", ["tcp", "rtu"])
+# tcp-fc23: one FC 23 request per cycle, at 1 kHz (config/hil-modbus-tcp-fc23.toml)
+@pytest.mark.parametrize("mode", ["tcp", "rtu", "tcp-fc23"])
 def test_closed_loop_settles_like_the_bench(mode: str, cli: Cli, tmp_path: Path) -> None:
     config = CONFIG / f"hil-modbus-{mode}.toml"
     # (the files as written: the test compares scenarios, the CLI does the validating)
