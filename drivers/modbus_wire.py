@@ -20,8 +20,9 @@ answers a function-code-4 read), and an RTU reply is never matched at all. Here:
   reply that completes after it is refused.
 
 RTU has no transaction id. Register reads therefore alternate their length by one register
-(``Request.alternate``): a late or repeated answer to the previous read has the other byte
-count and is skipped, never taken as this read's answer.
+(``Request.alternate``) so that no two consecutive requests on a line expect a reply of the
+same shape: a late or repeated answer to the previous request has another byte count or
+function code and is skipped, never taken as this one's answer.
 """
 
 from __future__ import annotations
@@ -147,14 +148,27 @@ class Request:
         """What this send asks for: ``quantity``, or one more on an alternate read."""
         return self.quantity + 1 if self._long else self.quantity
 
-    def next_send(self) -> None:
-        """Called once per send: flip the length of an alternating read."""
+    def next_send(self, previous_shape: int = -1) -> int:
+        """Called once per send with the shape of the line's previous request (see
+        :meth:`shape`): an alternating read asks for one register more when its usual
+        reply would look like the previous request's -- so any two consecutive requests on
+        the line, the same one repeated or two devices' reads on one unit, can never take
+        each other's replies. Returns this send's shape."""
         if self.alternate:
-            self._long = not self._long
+            self._long = False
+            if self.shape() == previous_shape:
+                self._long = True
             q = self.read_quantity()
-            at = 3
-            self.pdu[at] = (q >> 8) & 0xFF
-            self.pdu[at + 1] = q & 0xFF
+            self.pdu[3] = (q >> 8) & 0xFF
+            self.pdu[4] = q & 0xFF
+        return self.shape()
+
+    def shape(self) -> int:
+        """What the reply looks like on an RTU line: unit, function code and (reads) the
+        byte count or (writes) the echoed address, as one int."""
+        tail = self.expected_bytes() if self.fc in BIT_READS or self.fc in REGISTER_READS \
+            else self.address
+        return (self.unit << 24) | (self.fc << 16) | tail
 
     # -- the reply ----------------------------------------------------------------------------
 
@@ -322,6 +336,7 @@ class Link:
         self.view = memoryview(self.buf)
         self.tx = bytearray(300)
         self.txview = memoryview(self.tx)
+        self.last_shape = -1  # of the previous request sent on this line (RTU alternation)
 
     @property
     def connected(self) -> bool:
@@ -392,7 +407,7 @@ class Link:
         if not self._drain():
             return self.disconnected(req, "closed by the peer")
         self._before_send(deadline_ns)
-        req.next_send()
+        self.last_shape = req.next_send(self.last_shape)
         size = self._frame(req)
         out = self.txview[:size]
         fd = self.fd

@@ -236,6 +236,21 @@ def test_sensor_and_valve_on_one_unit_never_take_each_others_replies(mode: str) 
         assert rig.peer.device.writes[-1][0] == WRITE_REGISTER
 
 
+def test_two_reads_of_one_shape_on_one_unit_never_take_each_others_replies(mode: str) -> None:
+    """The valve's monitor and the sensor: one register each, holding table, one unit --
+    the same reply shape. The monitor's answer comes late, during the sensor's read."""
+    monitor = ('valve.modbus.monitor.table="holding"', "valve.modbus.monitor.address=1",
+               'valve.modbus.monitor.format="uint16"')
+    is_monitor = lambda ex: ex.pdu[0] == READ_HOLDING and ex.pdu[1:3] == b"\x00\x01"  # noqa: E731
+    with Rig(mode, mp.only(is_monitor, mp.late(1.5 * TIMEOUT_MS * 1e-3)), *monitor,
+             valve=True) as rig:
+        assert rig.ao is not None
+        for k in range(0, 6, 2):
+            assert rig.ao.read_monitor_volts() is None  # late: a timeout
+            status, reason, raw, _ = rig.read()
+            assert status == FAULT or raw == FIRST + k + 1, (k, raw, reason)
+
+
 # -- FC 23: one transaction per cycle -----------------------------------------------------------
 
 FC23 = ("valve.modbus.read_write=true",)
@@ -307,7 +322,7 @@ def _valid_rtu_answers(req: Request, buf: bytes) -> list[list[int]]:
 
 def _fresh(alternate: bool = True) -> Request:
     req = Request(1, READ_HOLDING, 0, 2, alternate=alternate)
-    req.next_send()
+    req.next_send(req.shape())  # the line's previous request looked like this one: 3 asked
     return req
 
 
