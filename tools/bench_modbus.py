@@ -364,30 +364,37 @@ def blocking(mode: str, calls: int) -> dict[str, Any]:
         try:
             cfg, sensor, _ = drivers_for(config, server.endpoint, sets)
             ao = ModbusAnalogOutput(cfg["valve"]["modbus"], cfg)
-            worst = {"read": 0, "write_volts": 0, "set_enable": 0, "read_monitor_volts": 0}
-            calls_of = (("read", sensor.read),
+            calls_of = [("read", sensor.read),
                         ("write_volts", functools.partial(ao.write_volts, 0.0)),
-                        ("set_enable", functools.partial(ao.set_enable, False)),
-                        ("read_monitor_volts", ao.read_monitor_volts))
+                        ("set_enable", functools.partial(ao.set_enable, False))]
+            if ao.monitor_req is not None:  # (not wired on the RTU map)
+                calls_of.append(("read_monitor_volts", ao.read_monitor_volts))
+            took: dict[str, list[int]] = {name: [] for name, _ in calls_of}
             with sensor, ao:
                 for _ in range(calls):
                     for name, call in calls_of:
                         t0 = time.perf_counter_ns()
                         call()
-                        worst[name] = max(worst[name], time.perf_counter_ns() - t0)
-            row = {f"{k}_max_ms": round(v * 1e-6, 2) for k, v in worst.items()}
-            row["worst_over_timeout"] = round(max(worst.values()) * 1e-6 / t, 2)
+                        took[name].append(time.perf_counter_ns() - t0)
+            for name, ns in took.items():
+                row[f"{name}_ms"] = {"p50": round(pct(ns, 0.5) * 1e-6, 2),
+                                     "max": round(max(ns) * 1e-6, 2)}
+            every = [v for ns in took.values() for v in ns]
+            row["p50_over_timeout"] = round(pct(every, 0.5) * 1e-6 / t, 2)
+            row["max_over_timeout"] = round(max(every) * 1e-6 / t, 2)
             client = pymodbus_client(cfg, server.endpoint, t * 1e-3)
             read, write = old_requests(cfg, client)
-            old = 0
+            old: list[int] = []
             for _ in range(calls):
                 for call in (read, functools.partial(write, 0)):
                     t0 = time.perf_counter_ns()
                     call()
-                    old = max(old, time.perf_counter_ns() - t0)
+                    old.append(time.perf_counter_ns() - t0)
             client.close()
-            row["old_pymodbus_max_ms"] = round(old * 1e-6, 2)
-            row["old_pymodbus_over_timeout"] = round(old * 1e-6 / t, 2)
+            row["old_pymodbus_ms"] = {"p50": round(pct(old, 0.5) * 1e-6, 2),
+                                      "max": round(max(old) * 1e-6, 2)}
+            row["old_pymodbus_p50_over_timeout"] = round(pct(old, 0.5) * 1e-6 / t, 2)
+            row["old_pymodbus_max_over_timeout"] = round(max(old) * 1e-6 / t, 2)
         finally:
             server.stop()
         out[fault] = row
