@@ -62,6 +62,11 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
 # "disconnect") takes the valve's link with it: nothing can confirm the centring either.
 EXPECTED_EXIT: dict[str, int] = {"safe_refused": 8}
 EXPECTED_EXIT_BY_SERVER: dict[str, int] = {"disconnect": 8}
+# A line that answers late, trickles or answers with the wrong function code does so to the
+# centring and the disable too: they reach the module (the server's record shows 0 V, off)
+# but no reply confirms them. An empty read reply leaves the writes' echoes intact.
+EXPECTED_EXIT_BY_SERVER.update(dict.fromkeys(("late_reply", "wrong_fc_reply",
+                                              "trickled_reply"), 8))
 REFUSED_SAFE_REASON = "injected: the module refuses the centre write and the disable"
 
 # NAMUR NE43: a 4-20 mA signal at or below 3.6 mA is a failure (a broken wire reads ~0..2 mA).
