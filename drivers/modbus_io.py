@@ -529,19 +529,10 @@ class ModbusPositionSensor(Driver):
     def close(self) -> None:
         bus, self.bus = self.bus, None
         if bus is not None:
-            try:
-                bus.release()
-            except Exception:  # noqa: BLE001 - closing must not raise
-                pass
+            bus.release()
 
     def read(self) -> PositionSample:
-        try:
-            return self._read()
-        except Exception as exc:  # noqa: BLE001 - a last line of defence: a bug is a fault
-            self.sample.fault(f"{type(exc).__name__}: {exc}")
-            return self.sample
-
-    def _read(self) -> PositionSample:
+        # (drivers.base.Driver guards read() and close() against a bug's exception)
         sample = self.sample
         bus = self.bus
         if bus is None:
@@ -747,10 +738,10 @@ class ModbusAnalogOutput(Driver):
     def close(self) -> None:
         bus, self.bus = self.bus, None
         if bus is not None:
-            try:
-                bus.release()
-            except Exception:  # noqa: BLE001 - closing must not raise
-                pass
+            bus.release()
+
+    # The transport's calls are not the roles' methods that drivers.base.Driver guards: each
+    # catches what a bug might raise itself, so that the valve driver sees a fault.
 
     def _failed(self, reason: str) -> bool:
         self.fault = reason

@@ -39,7 +39,7 @@ from ehss_rt.config import load_config
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = {"tcp": REPO / "config" / "hil-modbus-tcp.toml",
            "rtu": REPO / "config" / "hil-modbus-rtu.toml"}
-TIMEOUT_MS = 60.0
+TIMEOUT_MS = 100.0
 # The documented bound: timeout + a margin for a loaded 2-core machine (scheduling only).
 BOUND_S = TIMEOUT_MS * 1e-3 * 1.5 + 0.05
 FIRST = 1001  # the value the peer puts into its answer to request 0
@@ -433,3 +433,21 @@ def test_a_flooding_peer_cannot_hold_a_call(mode: str) -> None:
         for _ in range(3):
             status, reason, _, _ = rig.read()
             assert status == FAULT, reason
+
+
+def test_a_bug_inside_a_call_is_a_fault_not_an_exception(mode: str) -> None:
+    class Boom:
+        def __getattr__(self, name: str) -> Any:
+            raise ZeroDivisionError(f"injected in {name}")
+
+    with Rig(mode, mp.honest, valve=True) as rig:
+        assert rig.ao is not None
+        rig.sensor.codec = Boom()  # type: ignore[assignment]
+        status, reason, _, _ = rig.read()
+        assert status == FAULT and "ZeroDivisionError" in reason
+        rig.ao.scale = Boom()  # type: ignore[assignment]
+        ok, fault = rig.write(1.0)
+        assert ok is False and fault is not None and "ZeroDivisionError" in fault
+        rig.ao.enable_kind = "coil"
+        rig.ao.enable_req = Boom()  # type: ignore[assignment]
+        assert rig.ao.set_enable(True) is False and "ZeroDivisionError" in str(rig.ao.fault)

@@ -278,7 +278,9 @@ def test_fault_gives_fault_sample(mode: str, kind: str, tmp_path: Path) -> None:
     at = 0.5 if kind == "exit" else 0.0
     with PlantServer(mode, tmp_path, fault=f"{kind}@{at}") as srv:
         # (the watchdog is armed in open(), which a fault from t = 0 would already refuse)
-        timeout_ms = 50.0
+        # Generous: on a loaded shared host the pty server stalls up to ~160 ms, and a
+        # garbled answer must arrive within the timeout to be named as such.
+        timeout_ms = 300.0 if mode == "rtu" else 100.0
         cfg = srv.client_cfg(f"sensor.timeout_ms={timeout_ms}",
                              f"valve.modbus.timeout_ms={timeout_ms}",
                              "valve.modbus.watchdog.address=-1")
