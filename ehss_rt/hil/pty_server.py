@@ -21,8 +21,8 @@ from typing import Any, TextIO
 
 from ehss_rt.hil.core import RealTimePlant
 
-SERIAL_FAULTS = ("exit", "stop", "garbage", "ne43", "freeze_seq")
-CAN_FAULTS = ("exit", "stop", "heartbeat_lost", "node_reset")
+SERIAL_FAULTS = ("exit", "stop", "garbage", "ne43", "freeze_seq", "backlog", "late_reply")
+CAN_FAULTS = ("exit", "stop", "heartbeat_lost", "node_reset", "foreign_frames")
 
 
 class Fault:
