@@ -27,6 +27,11 @@ SENSOR_KINDS = ("dropout", "freeze", "spike", "nan", "current_out_of_range", "no
 VALVE_KINDS = ("valve_write_failure", "safe_refused")
 LOOP_KINDS = ("overrun_storm",)
 KINDS = SENSOR_KINDS + VALVE_KINDS + LOOP_KINDS
+# Made on the wire by a Modbus HIL server (what is under test is the driver's reply checks
+# and total deadlines), only on the Modbus paths: a reply 1.5x the timeout late, a
+# well-formed reply with another function code, a read reply with no data, a reply trickled
+# byte by byte over 2x the timeout.
+PROTOCOL_KINDS = ("late_reply", "wrong_fc_reply", "empty_reply", "trickled_reply")
 TRIGGER = "trigger"  # internal: tell a HIL server to misbehave now
 
 # What the supervisor is expected to report for each injected fault. A device that dies
@@ -46,6 +51,11 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     # request with an exception, the sensor's read meets it first.
     "safe_refused": ("valve_fault", "sensor_fault"),
     "overrun_storm": ("overrun",),
+    # whichever request of the cycle meets the bad reply first: the sensor's or the valve's
+    "late_reply": ("sensor_fault", "valve_fault"),
+    "wrong_fc_reply": ("sensor_fault", "valve_fault"),
+    "empty_reply": ("sensor_fault", "valve_fault"),
+    "trickled_reply": ("sensor_fault", "valve_fault"),
     # matrix rows a HIL server (or the bus) produces for real; no driver wrapper can fake them
     # no fresh value arrives: whichever check sees it first -- the value stops changing
     # (frozen_cycles) or its age passes sensor.stale_after_ms / fault_after_ms
@@ -58,6 +68,11 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
 # "disconnect") takes the valve's link with it: nothing can confirm the centring either.
 EXPECTED_EXIT: dict[str, int] = {"safe_refused": 8}
 EXPECTED_EXIT_BY_SERVER: dict[str, int] = {"disconnect": 8}
+# A line that answers late, trickles or answers with the wrong function code does so to the
+# centring and the disable too: they reach the module (the server's record shows 0 V, off)
+# but no reply confirms them. An empty read reply leaves the writes' echoes intact.
+EXPECTED_EXIT_BY_SERVER.update(dict.fromkeys(("late_reply", "wrong_fc_reply",
+                                              "trickled_reply"), 8))
 REFUSED_SAFE_REASON = "injected: the module refuses the centre write and the disable"
 
 # Matrix-only kinds, each on the one path whose wire can carry it (not --fault kinds):
@@ -301,7 +316,8 @@ def work_injector_for(specs: list[FaultSpec], cfg: dict[str, Any]) -> Any:
 # -- the matrix ---------------------------------------------------------------------------
 
 PATHS = {"sim": "bench-sim.toml", "modbus-tcp": "hil-modbus-tcp.toml",
-         "serial": "hil-serial.toml", "can": "hil-can.toml"}
+         "serial": "hil-serial.toml", "can": "hil-can.toml",
+         "modbus-rtu": "hil-modbus-rtu.toml"}
 
 # Where a HIL path can produce the fault for real, the server does it (KIND@T on its command
 # line); everything else goes through the driver wrapper.
@@ -313,7 +329,14 @@ SERVER_FAULTS = {
     ("serial", "serial_backlog"): "backlog",
     ("serial", "late_poll_reply"): "late_reply",
     ("modbus-tcp", "safe_refused"): "exception",  # every request answered with exception 4
+    **{(path, kind): server for path in ("modbus-tcp", "modbus-rtu")
+       for kind, server in zip(PROTOCOL_KINDS, ("late", "wrong_fc", "empty", "trickle"),
+                               strict=True)},
 }
+# The paths that run the protocol rows; modbus-rtu runs only them (the other faults reach
+# the loop the same way as over TCP).
+PROTOCOL_PATHS = ("modbus-tcp", "modbus-rtu")
+PROTOCOL_ONLY = ("modbus-rtu",)
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
 
@@ -322,9 +345,14 @@ RUN_S = 2.5
 
 
 def matrix_cases(paths: list[str]) -> list[tuple[str, str]]:
-    return [(path, kind) for path in paths
-            for kind in (*KINDS, *(k for k, p in PATH_KINDS.items() if p == path))
-            if (path, kind) not in NOT_APPLICABLE]
+    cases = []
+    for path in paths:
+        kinds: tuple[str, ...] = () if path in PROTOCOL_ONLY else (
+            *KINDS, *(k for k, p in PATH_KINDS.items() if p == path))
+        if path in PROTOCOL_PATHS:
+            kinds += PROTOCOL_KINDS
+        cases += [(path, kind) for kind in kinds if (path, kind) not in NOT_APPLICABLE]
+    return cases
 
 
 def _error_frame_into(sensor: Any) -> None:
