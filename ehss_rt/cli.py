@@ -37,6 +37,13 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plot", action="store_true", help="do not write a PNG")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no status line")
+    p.add_argument("--console", metavar="[HOST:]PORT",
+                   help="live console (web page + API) on HOST:PORT (default host 127.0.0.1)")
+    p.add_argument("--console-token", metavar="[NAME:]SECRET",
+                   help="operator token for every write (default: $EHSS_RT_CONSOLE_TOKEN, "
+                        "else one is generated and printed)")
+    p.add_argument("--stream", metavar="udp://HOST:PORT",
+                   help="stream channels as PlotJuggler UDP JSON")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -112,6 +119,11 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         from ehss_rt.runner import default_recording_path
 
         args.record = str(cfg["record"]["path"] or default_recording_path(cfg))
+    console = None
+    if args.console is not None or args.stream is not None:
+        from ehss_rt.console import make_options
+
+        console = make_options(args.console, args.console_token, args.stream)
     wrap = work = None
     if dry_run and args.fault:
         from ehss_rt.faults import parse_faults, work_injector_for, wrapper_for
@@ -122,7 +134,7 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         status = _start_status(args, cfg_live)
         try:
             result = run(cfg_live, record_path=args.record, dry_run=dry_run, wrap_drivers=wrap,
-                         work_injector=work)
+                         work_injector=work, console=console)
         finally:
             if status is not None:
                 status.terminate()

@@ -127,7 +127,7 @@ class Loop:
                  duration_s: float, relative_reference: bool, overrun_startup_cycles: int,
                  overrun_max_consecutive: int, overrun_max_total: int,
                  work_injector: Any = None, stop: StopRequests | None = None,
-                 stop_baseline: int = 0) -> None:
+                 stop_baseline: int = 0, mailbox: Any = None) -> None:
         self.clock = clock
         self.sensor = sensor
         self.valve = valve
@@ -147,6 +147,13 @@ class Loop:
         self.stop_baseline = stop_baseline  # stops counted before this run are not its own
         self.stats = LoopStats()
         self.t_enable_s = 0.0
+        # Live parameter changes (ehss_rt.console.mailbox): without a console, a byte that
+        # never changes, so the cycle is the same code either way.
+        if mailbox is None:
+            from ehss_rt.console.mailbox import NullMailbox
+
+            mailbox = NullMailbox()
+        self.mailbox = mailbox
 
     def run(self) -> LoopStats:
         clock, sensor, valve, ctrl = self.clock, self.sensor, self.valve, self.controller
@@ -158,8 +165,12 @@ class Loop:
         period, dt, n_cycles = self.period_ns, self.dt_s, self.n_cycles
         signals_seen = self.stop_baseline
         record_us = 0.0
+        mailbox = self.mailbox
+        request = mailbox.view  # byte 0: the console's request number
+        request_seen, state_seen = request[0], sup.state
         wall0 = time.perf_counter()
         start = clock.now_ns() + period
+        mailbox.started(start, period)
         k = 0
         while k < n_cycles and sup.cycles_left != 0:
             deadline = start + k * period
@@ -176,6 +187,8 @@ class Loop:
                 deadline += missed * period
             t0 = perf()
             t_s = k * dt
+            if request[0] != request_seen or sup.state != state_seen:  # cycle boundary
+                request_seen, state_seen = mailbox.service(k, t_s, sup.state)
             sample = sensor.read()  # read
             t1 = perf()
             ref_m = ref.at(t_s - self.t_enable_s)  # control

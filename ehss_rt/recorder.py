@@ -80,7 +80,7 @@ from ehss_rt.recorder_writer import (
 )
 
 __all__ = ["MAGIC", "NullRecorder", "Recorder", "RunRecorder", "column", "encode_header",
-           "read_header", "read_recording"]
+           "events_path", "read_events", "read_header", "read_recording"]
 
 log = logging.getLogger(__name__)
 
@@ -105,6 +105,7 @@ class RunRecorder(Protocol):
     def open(self) -> RunRecorder: ...
     def append(self, *values: float) -> None: ...
     def appender(self) -> Callable[..., None]: ...
+    def event(self, event: dict[str, Any]) -> None: ...
     def close(self) -> int: ...
 
 
@@ -176,6 +177,28 @@ def read_recording(path: str | Path, *, mmap: bool = False) -> tuple[dict[str, A
     else:
         data = np.fromfile(path, dtype="<f8", count=nrows * ncols, offset=offset)
     return header, data.reshape(nrows, ncols)
+
+
+def events_path(path: str | Path) -> Path:
+    """The recording's event stream: ``<recording>.events``, one JSON object per line."""
+    path = Path(path)
+    return path.with_name(path.name + ".events")
+
+
+def read_events(path: str | Path) -> list[dict[str, Any]]:
+    """The events of a recording (live parameter changes, state changes), oldest first; a
+    last line cut short by a kill is ignored. No event stream: an empty list."""
+    try:
+        text = events_path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return []
+    events = []
+    for line in text.splitlines():
+        try:
+            events.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return events
 
 
 def column(data: np.ndarray, header: dict[str, Any], name: str) -> np.ndarray:
@@ -260,6 +283,8 @@ class Recorder:
         self.overflows = 0
         self.rows_written: int | None = None  # set by close()
         self.writer_returncode: int | None = None  # set by close()
+        self.events_lost = 0
+        self._events_pending: list[bytes] = []
         self._tail = _CLOSED_TAIL
         self._struct = struct.Struct(f"<{len(columns)}d")
         self._shm: shared_memory.SharedMemory | None = None
@@ -298,6 +323,36 @@ class Recorder:
         if self._state != "open":
             raise RuntimeError("appender() needs an open recorder")
         return self.__dict__["append"]
+
+    def event(self, event: dict[str, Any]) -> None:
+        """Hand one event (a dict of JSON values) to the writer, which appends it to
+        :func:`events_path`. Never blocks: the line goes down the writer's stdin pipe,
+        set non-blocking; if the pipe is full, it waits in memory for the next call or
+        ``close()``. For rare events only (a live change): it formats JSON in the caller."""
+        from ehss_rt.console.mailbox import dumps_event
+
+        self._events_pending.append(dumps_event(event))
+        self._flush_events()
+
+    def _flush_events(self) -> None:
+        proc = self._proc
+        if proc is None or proc.stdin is None or proc.stdin.closed:
+            return
+        fd = proc.stdin.fileno()
+        while self._events_pending:
+            line = self._events_pending[0]
+            try:
+                sent = os.write(fd, line)  # <= PIPE_BUF: all or nothing
+            except BlockingIOError:
+                return
+            except OSError:  # the writer is gone: nothing can take it any more
+                self.events_lost += len(self._events_pending)
+                self._events_pending.clear()
+                return
+            if sent != len(line):  # never for a line <= PIPE_BUF; keep the rest
+                self._events_pending[0] = line[sent:]
+                return
+            self._events_pending.pop(0)
 
     # -- lifecycle ------------------------------------------------------------------------
 
@@ -379,6 +434,8 @@ class Recorder:
         if got != READY:
             raise RuntimeError(f"recorder writer: unexpected handshake {got!r}")
         self._proc.stdout.close()  # the writer never writes there again
+        assert self._proc.stdin is not None
+        os.set_blocking(self._proc.stdin.fileno(), False)  # event() must never block
         self._shm_name_ours = False  # the writer has unlinked it
         if sys.version_info < (3, 13):
             # ... so our resource tracker must not try to unlink it (and warn) at exit.
@@ -409,6 +466,10 @@ class Recorder:
     def _teardown(self) -> None:
         proc, shm = self._proc, self._shm
         if proc is not None:
+            if proc.stdin is not None and not proc.stdin.closed and self._events_pending:
+                with contextlib.suppress(OSError):  # the run is over: now it may wait
+                    os.set_blocking(proc.stdin.fileno(), True)
+                self._flush_events()
             if proc.stdin is not None:
                 with contextlib.suppress(OSError):
                     proc.stdin.close()  # EOF: the writer drains everything published and exits
@@ -472,6 +533,9 @@ class NullRecorder:
 
     def appender(self) -> Callable[..., None]:
         return _drop
+
+    def event(self, event: dict[str, Any]) -> None:
+        return None
 
     def close(self) -> int:
         self.rows_written = 0

@@ -122,6 +122,32 @@ def _write_all(fd: int, view: memoryview) -> None:
         view = view[os.write(fd, view):]
 
 
+class _EventSink:
+    """The recording's event stream: whole JSON lines from the producer's pipe, appended to
+    ``<recording>.events`` (created on the first event only)."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+        self.fd = -1
+        self.partial = b""
+
+    def feed(self, chunk: bytes) -> None:
+        data = self.partial + chunk
+        end = data.rfind(b"\n") + 1
+        self.partial = data[end:]
+        if end:
+            if self.fd < 0:
+                self.fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_CLOEXEC,
+                                  0o644)
+            _write_all(self.fd, memoryview(data[:end]))
+
+    def close(self) -> None:
+        if self.fd >= 0:
+            os.fsync(self.fd)
+            os.close(self.fd)
+            self.fd = -1
+
+
 def run(shm_name: str, path: str, nslots: int, row_bytes: int, ppid: int,
         flush_interval_s: float = FLUSH_INTERVAL_S, fsync_interval_s: float = 0.0) -> int:
     """Drain the ring into ``path`` until the producer goes away; returns an exit status."""
@@ -140,6 +166,7 @@ def run(shm_name: str, path: str, nslots: int, row_bytes: int, ppid: int,
         fsync_every = max(1, int(fsync_interval_s / flush_interval_s)) if fsync_interval_s else 0
         ticks = 0
         producer_gone = False
+        events = _EventSink(path + ".events")
         while True:
             head = ctrl[HEAD_INDEX]
             while tail < head:
@@ -153,11 +180,16 @@ def run(shm_name: str, path: str, nslots: int, row_bytes: int, ppid: int,
             ticks += 1
             if fsync_every and ticks % fsync_every == 0:
                 os.fsync(fd)
-            if poller.poll(timeout_ms) and not os.read(0, 4096):
-                producer_gone = True  # EOF: close() or the producer died; drain once more
+            if poller.poll(timeout_ms):
+                chunk = os.read(0, 65536)
+                if not chunk:
+                    producer_gone = True  # EOF: close() or the producer died; drain once more
+                else:
+                    events.feed(chunk)  # after the rows drained above: their cycles are in
             elif _stop_requested or os.getppid() != ppid:
                 producer_gone = True
         os.fsync(fd)
+        events.close()
     except OSError as exc:  # disk full, I/O error: the rows so far stay whole and readable
         print(f"ehss_rt.recorder_writer: {path}: {exc}", file=sys.stderr)
         status = 1

@@ -92,6 +92,18 @@ class LevantDifferentiator:
         self.u = nan
         self._started = False
 
+    def set_bound(self, L: float) -> None:
+        """A new bound L (live tuning) with lambda = 1.5 sqrt(L), alpha = 1.1 L as at
+        construction; the state (z, v) is kept, so the estimate moves on without a restart."""
+        if not (isfinite(L) and L > 0.0):
+            raise ValueError(f"L must be finite and > 0, got {L}")
+        self.L = float(L)
+        self.lam = 1.5 * sqrt(self.L)
+        self.alpha = 1.1 * self.L
+        self._a = self.dt_s * self.lam
+        self._h2alpha = self.dt_s * self.dt_s * self.alpha
+        self._halpha = self.dt_s * self.alpha
+
     def step(self, f: float) -> float:
         # Eq. 40
         if not self._started:

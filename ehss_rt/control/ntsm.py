@@ -72,6 +72,16 @@ class NtsmSta:
         self.e_m = 0.0
         self.velocity_est_mps = nan
 
+    def set_gains(self, k3: float | None = None, k4: float | None = None,
+                  beta1: float | None = None) -> None:
+        """New gains from the next step on (live tuning); bumpless: the STA integrator and the
+        differentiator are kept (a new beta1 moves the surface, Eq. 43, and so s2)."""
+        if beta1 is not None and not (isfinite(beta1) and beta1 >= 0.0):
+            raise ValueError(f"beta1 must be finite and >= 0, got {beta1}")
+        self.sta.set_gains(k3, k4)
+        if beta1 is not None:
+            self.beta1 = float(beta1)
+
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         if self._true_velocity:
             xdot = velocity_mps if velocity_mps == velocity_mps else 0.0

@@ -84,6 +84,31 @@ class Pid:
         self.s = 0.0
         self.velocity_est_mps = nan
 
+    def set_gains(self, kp: float | None = None, ki: float | None = None,
+                  kd: float | None = None, tf_s: float | None = None) -> None:
+        """New gains from the next step on (live tuning). Bumpless in the integral term: the
+        stored integral is rescaled by ki_old / ki_new so ki * integral is continuous (a new
+        kp or kd still moves u by its own term, which has no state to absorb it)."""
+        for name, val in (("kp", kp), ("ki", ki), ("kd", kd)):
+            if val is not None and not (isfinite(val) and val >= 0.0):
+                raise ValueError(f"{name} must be finite and >= 0, got {val}")
+        if tf_s is not None and not (isfinite(tf_s) and tf_s > 0.0):
+            raise ValueError(f"tf_s must be > 0, got {tf_s}")
+        if ki is not None:
+            if ki > 0.0:
+                self.integral *= self.ki / float(ki)
+            else:
+                self.integral = 0.0
+            self.ki = float(ki)
+        if kp is not None:
+            self.kp = float(kp)
+        if kd is not None:
+            self.kd = float(kd)
+        if tf_s is not None:
+            self.tf_s = float(tf_s)
+            self._a = 1.0 - exp(-self.dt_s / self.tf_s)
+            self._inv_tf = 1.0 / self.tf_s
+
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         # PID baseline (no equation in the paper)
         if not self._started:

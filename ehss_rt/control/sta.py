@@ -111,6 +111,17 @@ class SuperTwisting:
         self.u_unlimited_v = 0.0
         self.saturated = False
 
+    def set_gains(self, k1: float | None = None, k2: float | None = None) -> None:
+        """New gains from the next step on (live tuning). Bumpless: the integrator v is kept,
+        so u moves only by the k1 term's change, -(k1_new - k1_old) |s|^(1/2) sgn(s)."""
+        k1 = self.k1 if k1 is None else float(k1)
+        k2 = self.k2 if k2 is None else float(k2)
+        if not (isfinite(k1) and isfinite(k2) and k1 >= 0.0 and k2 >= 0.0):
+            raise ValueError(f"STA gains must be finite and >= 0, got k1={k1}, k2={k2}")
+        self.k1, self.k2 = k1, k2
+        self._h2k2 = self.dt_s * self.dt_s * k2
+        self._hk1 = self.dt_s * k1
+
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         # Eq. 34 (s = x5 - x5d) and Eq. 38
         return self.update(position_m - reference_m, 0.0)

@@ -120,6 +120,25 @@ class StaDo:
         self.rho_raw = 0.0
         self.u_prev_v = 0.0
 
+    def set_gains(self, k1: float | None = None, k2: float | None = None,
+                  b0: float | None = None, w_q_rad_s: float | None = None) -> None:
+        """New gains from the next step on (live tuning), bumpless: the STA integrator and the
+        observer's filter are kept; on a new b0 the filtered estimate is rescaled by
+        b0_new / b0_old so that the compensation -rho_f / b0 is continuous."""
+        if b0 is not None and not (isfinite(b0) and b0 > 0.0):
+            raise ValueError(f"b0 must be finite and > 0, got {b0}")
+        if w_q_rad_s is not None and not (isfinite(w_q_rad_s) and w_q_rad_s > 0.0):
+            raise ValueError(f"w_q_rad_s must be finite and > 0, got {w_q_rad_s}")
+        self.sta.set_gains(k1, k2)
+        if b0 is not None and not self._paper:
+            self.rho_hat *= float(b0) * self._inv_b0
+        if b0 is not None:
+            self.b0 = float(b0)
+            self._inv_b0 = 1.0 / self.b0
+        if w_q_rad_s is not None:
+            self.w_q_rad_s = float(w_q_rad_s)
+            self._a = 1.0 - exp(-self.w_q_rad_s * self.dt_s)
+
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
         xdot = self.diff.step(position_m)  # Eq. 40
         self.velocity_est_mps = xdot

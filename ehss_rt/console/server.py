@@ -1,0 +1,566 @@
+"""The console process: web page, HTTP API, WebSocket, triggered capture, UDP stream.
+
+Started by :class:`ehss_rt.console.ConsoleProcess` as ``python -m ehss_rt.console.server``;
+its spec (recording, mailbox, tunables, token) arrives as one JSON line on stdin, whose EOF
+(the loop process closed it or died) ends the console. aiohttp serves everything from one
+asyncio loop; a 20 ms tick tails the recording and feeds the WebSocket clients, the
+capture and the UDP stream. Every input is checked here, before anything reaches the loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import hmac
+import json
+import math
+import os
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from aiohttp import WSMsgType, web
+
+from ehss_rt.console import is_loopback
+from ehss_rt.console.capture import Capture, TriggerSpec
+from ehss_rt.console.mailbox import APPLIED, REFUSED_STATE, MailboxClient
+from ehss_rt.console.paramsets import changes_from, diff, dumps, live_config
+from ehss_rt.console.stream import LIVE_CHANNELS, Tail, UdpStream, decimate
+from ehss_rt.console.tunables import ChangeError, Tunable, check_changes
+from ehss_rt.log import get_logger
+from ehss_rt.recorder import read_events
+from ehss_rt.safety import RUNNING, STARTING, STATE_NAMES
+
+log = get_logger("ehss_rt.console")
+
+STATIC = Path(__file__).resolve().parent / "static"
+TICK_S = 0.02
+MAX_BODY_BYTES = 64 * 1024
+MAX_WS_CLIENTS = 16
+WS_QUEUE = 100  # messages per client (~2 s at 50/s); beyond: drop the oldest
+OPERATOR_IDLE_S = 30.0
+ACK_TIMEOUT_S = 5.0
+DISPLAY_POINTS_PER_S = 250.0
+
+
+class RateLimit:
+    """A token bucket per peer host: ``burst`` at once, ``rate_per_s`` sustained."""
+
+    def __init__(self, rate_per_s: float, burst: float) -> None:
+        self.rate, self.burst = rate_per_s, burst
+        self.buckets: dict[str, tuple[float, float]] = {}
+
+    def allow(self, key: str) -> bool:
+        now = time.monotonic()
+        level, then = self.buckets.get(key, (self.burst, now))
+        level = min(self.burst, level + (now - then) * self.rate)
+        if level < 1.0:
+            self.buckets[key] = (level, now)
+            return False
+        self.buckets[key] = (level - 1.0, now)
+        if len(self.buckets) > 1000:  # a scan from many addresses: forget the oldest
+            self.buckets.pop(next(iter(self.buckets)))
+        return True
+
+
+def _reject_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a number JSON allows (no NaN or Infinity)")
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"key {k[:40]!r} given twice")
+        out[k] = v
+    return out
+
+
+def strict_json(text: str) -> Any:
+    """JSON as RFC 8259 has it: no NaN/Infinity tokens, no duplicate keys."""
+    return json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+
+
+def _error(status: int, message: str, **extra: Any) -> web.Response:
+    headers = {"WWW-Authenticate": 'Bearer realm="ehss-rt console"'} if status == 401 else None
+    return web.json_response({"error": message, **extra}, status=status, headers=headers)
+
+
+class Console:
+    def __init__(self, spec: dict[str, Any]) -> None:
+        self.spec = spec
+        self.token: str = spec["token"]
+        self.token_name: str = spec["token_name"]
+        self.loop_pid: int = spec["loop_pid"]
+        self.recording = Path(spec["recording"])
+        self.config: dict[str, Any] = spec["config"]
+        self.tunables: dict[str, Tunable] = {}
+        self.live: dict[str, float] = {}
+        self.order: list[str] = []
+        for t in spec["tunables"]:
+            value = t.pop("value")
+            t.pop("type", None)
+            self.tunables[t["name"]] = Tunable(**t)
+            self.live[t["name"]] = value
+            self.order.append(t["name"])
+        self.mailbox = MailboxClient(spec["mailbox"])
+        self.tail = Tail(str(self.recording))
+        self.rate_hz = self.tail.rate_hz
+        self.bucket = max(1, round(self.rate_hz / DISPLAY_POINTS_PER_S))
+        self.capture = Capture(self.tail.ring, self.tail.columns, self.tail.header, self.rate_hz,
+                               self.recording.parent, self.recording.stem)
+        self.udp = UdpStream(*spec["stream"], self.rate_hz, spec["stream_hz"],
+                             self.tail.index) if spec.get("stream") else None
+        self.clients: dict[web.WebSocketResponse, dict[str, Any]] = {}
+        self.last_row: np.ndarray | None = None
+        self.write_limit = RateLimit(5.0, 10.0)
+        self.read_limit = RateLimit(100.0, 200.0)
+        self.operator: dict[str, Any] | None = None
+        self.change_lock = asyncio.Lock()
+        self.port = 0
+        self.host = spec["host"]
+        self.loopback_only = is_loopback(self.host)
+        self.sets_saved = 0
+        self.t0_epoch_ms: float | None = None
+        self.stopped = asyncio.Event()
+
+    # -- the tick: tail, stream, capture ------------------------------------------------
+
+    async def ticker(self) -> None:
+        while not self.stopped.is_set():
+            try:
+                self.tick()
+            except Exception as exc:  # never let one bad batch end the console
+                log.error("console.tick_failed", error=repr(exc))
+            await asyncio.sleep(TICK_S)
+
+    def tick(self) -> None:
+        rows = self.tail.poll()
+        if self.t0_epoch_ms is None:
+            start_ns = self.mailbox.loop_status()["start_ns"]
+            if start_ns and self.spec.get("clock") == "real":
+                self.t0_epoch_ms = (time.time_ns() - time.monotonic_ns() + start_ns) / 1e6
+        if not len(rows):
+            return
+        first = self.tail.rows_read - len(rows)
+        self.last_row = rows[-1]
+        if self.udp is not None:
+            self.udp.feed(rows, first)
+        saved = self.capture.feed()
+        if saved is not None:
+            log.info("console.capture", path=saved["path"], rows=saved["rows"])
+        if self.clients:
+            msg = {"type": "data", **decimate(rows, self.tail.index, self.bucket),
+                   "health": self.health()}
+            text = json.dumps(msg)
+            for info in self.clients.values():
+                q: asyncio.Queue[str] = info["queue"]
+                if q.full():  # the browser is behind: drop the oldest, never wait
+                    q.get_nowait()
+                    info["dropped"] += 1
+                q.put_nowait(text)
+
+    def health(self) -> dict[str, Any]:
+        row = self.last_row
+        ls = self.mailbox.loop_status()
+        out: dict[str, Any] = {"rows": self.tail.rows_read, "dropped": self.tail.dropped,
+                               "rate_hz": self.rate_hz, "clock": self.spec.get("clock"),
+                               "dry_run": self.spec.get("dry_run", False),
+                               "trip": ls["trip"], "t0_epoch_ms": self.t0_epoch_ms,
+                               "pending": self.mailbox.busy()}
+        if row is None:
+            out.update({"cycle": None, "t_s": None, "state": "starting", "overruns": 0,
+                        "skipped": 0})
+            return out
+        i = self.tail.index
+        state = int(row[i["state"]])
+        recent = self.tail.ring.last(int(self.rate_hz))[:, i["tet_us"]]
+        recent = recent[np.isfinite(recent)]
+        out.update({
+            "cycle": int(row[i["cycle"]]), "t_s": float(row[i["t_s"]]),
+            "state": STATE_NAMES[state] if 0 <= state < len(STATE_NAMES) else str(state),
+            "overruns": int(row[i["overruns"]]), "skipped": int(row[i["skipped"]]),
+            "tet_p99_us": float(np.percentile(recent, 99)) if len(recent) else None,
+            "sample_age_us": _finite(row[i["sample_age_us"]]),
+            "sensor_status": int(row[i["sensor_status"]]),
+            "position_m": _finite(row[i["position_m"]]),
+        })
+        return out
+
+    # -- security ----------------------------------------------------------------------
+
+    def _peer(self, request: web.Request) -> tuple[str, str]:
+        peer = request.transport.get_extra_info("peername") if request.transport else None
+        host = str(peer[0]) if peer else "?"
+        port = str(peer[1]) if peer and len(peer) > 1 else "?"
+        return host, f"{host}:{port}"
+
+    def _host_ok(self, request: web.Request) -> bool:
+        """Bound to loopback, only loopback names in Host (a DNS-rebinding page cannot reach
+        the API through a name of its own)."""
+        if not self.loopback_only:
+            return True
+        host = request.host.rsplit(":", 1)[0].strip("[]") if request.host else ""
+        return is_loopback(host)
+
+    def _origin_ok(self, request: web.Request) -> bool:
+        origin = request.headers.get("Origin")
+        return origin is None or origin == f"http://{request.host}"
+
+    def _token_ok(self, request: web.Request) -> bool:
+        auth = request.headers.get("Authorization", "")
+        scheme, _, given = auth.partition(" ")
+        if scheme.lower() != "bearer":
+            given = request.query.get("token", "") if request.method == "GET" else ""
+        return hmac.compare_digest(given.strip().encode(), self.token.encode())
+
+    @web.middleware
+    async def guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        host, _ = self._peer(request)
+        if not self._host_ok(request):
+            return _error(403, "Host header is not a loopback name")
+        if not self.read_limit.allow(host):
+            return _error(429, "too many requests: slow down")
+        if request.path.startswith("/api/"):
+            if not self._origin_ok(request):
+                return _error(403, "cross-origin request refused")
+            if not is_loopback(host) and not self._token_ok(request):
+                return _error(401, "viewing from another host needs the token")
+        return await handler(request)
+
+    async def _write_gate(self, request: web.Request) -> tuple[str, web.Response | None]:
+        """Rate limit, token, operator: every write passes here. Returns (who, refusal)."""
+        host, peer = self._peer(request)
+        who = f"{self.token_name}@{peer}"
+        if not self.write_limit.allow(host):
+            return who, _error(429, "too many writes: at most 5 a second")
+        if not self._token_ok(request):
+            return who, _error(401, "this write needs the operator token "
+                                    "(Authorization: Bearer <token>)")
+        client = request.headers.get("X-Console-Client", "")[:64] or host
+        now = time.monotonic()
+        op = self.operator
+        if op is not None and op["client"] != client and now - op["last"] < OPERATOR_IDLE_S:
+            return who, _error(409, f"another operator holds the console ({op['who']}, last "
+                                    f"write {now - op['last']:.0f} s ago); it is free after "
+                                    f"{OPERATOR_IDLE_S:.0f} s without writes")
+        self.operator = {"client": client, "who": who, "last": now}
+        return who, None
+
+    async def _body(self, request: web.Request) -> str:
+        raw = await request.read()  # aiohttp refuses more than client_max_size (413)
+        return raw.decode("utf-8")
+
+    # -- handlers ------------------------------------------------------------------------
+
+    async def index(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC / "index.html",
+                                headers={"Cache-Control": "no-store",
+                                         "Content-Security-Policy": "default-src 'self'; "
+                                         "connect-src 'self' ws: wss:; img-src 'self' data:",
+                                         "X-Frame-Options": "DENY"})
+
+    async def status(self, request: web.Request) -> web.Response:
+        out = self.health()
+        out["operator"] = self.operator["who"] if self.operator and (
+            time.monotonic() - self.operator["last"] < OPERATOR_IDLE_S) else None
+        out["recording"] = str(self.recording)
+        out["channels"] = list(LIVE_CHANNELS)
+        out["columns"] = self.tail.columns
+        return web.json_response(out)
+
+    async def get_params(self, request: web.Request) -> web.Response:
+        params = {}
+        for name in self.order:
+            t = self.tunables[name]
+            params[name] = {"value": self.live[name], "unit": t.unit, "min": t.min,
+                            "max": t.max, "min_exclusive": t.min_exclusive,
+                            "tighten": t.tighten or None, "doc": t.doc, "type": "float"}
+        return web.json_response({"params": params, "pending": self.mailbox.busy()})
+
+    async def post_params(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        try:
+            changes = strict_json(await self._body(request))
+        except (ValueError, UnicodeDecodeError) as exc:
+            return _error(400, f"malformed JSON: {str(exc)[:200]}")
+        return await self._change(changes, who)
+
+    async def _change(self, changes: Any, who: str) -> web.Response:
+        row = self.last_row
+        i = self.tail.index
+        position = float(row[i["position_m"]]) if row is not None else None
+        try:
+            clean = check_changes(changes, self.tunables, self.live, position)
+        except ChangeError as exc:
+            return _error(400, str(exc))
+        state = int(row[i["state"]]) if row is not None else STARTING
+        if state not in (STARTING, RUNNING):
+            return _error(409, f"refused: the loop is {STATE_NAMES[state]}; changes are taken "
+                               "only while starting or running")
+        async with self.change_lock:
+            if self.mailbox.busy():
+                return _error(409, "a change is still waiting for the loop")
+            names = list(clean)
+            entries = [(self.order.index(n), clean[n]) for n in names]
+            queued_ns = time.monotonic_ns()
+            seq = self.mailbox.submit(entries, who)
+            deadline = time.monotonic() + ACK_TIMEOUT_S
+            while self.mailbox.ack_seq() != seq:
+                if time.monotonic() > deadline:
+                    return _error(504, "the loop has not taken the change yet; it will when it "
+                                       "runs its next cycle (GET /api/params shows the values)")
+                await asyncio.sleep(0.001)
+            ack = self.mailbox.ack(len(entries))
+        if ack["status"] == REFUSED_STATE:
+            return _error(409, "refused by the loop: it is tripped, stopping or done")
+        if ack["status"] != APPLIED:
+            return _error(400, "refused by the loop's own range check")
+        old = dict(zip(names, ack["old"], strict=True))
+        self.live.update(clean)
+        for name in names:
+            log.info("console.change", cycle=ack["cycle"], t_s=ack["t_s"], name=name,
+                     old=old[name], new=clean[name], who=who)
+        out = {"applied_cycle": ack["cycle"], "t_s": ack["t_s"], "values": clean, "old": old}
+        ls = self.mailbox.loop_status()
+        if ls["start_ns"] and ls["period_ns"] and self.spec.get("clock") == "real":
+            # the cycle running when the request was written: applied - queued = hand-over
+            out["queued_cycle"] = (queued_ns - ls["start_ns"]) // ls["period_ns"]
+        return web.json_response(out)
+
+    async def post_stop(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        log.warning("console.stop", who=who)
+        try:
+            os.kill(self.loop_pid, signal.SIGTERM)  # exactly what Ctrl-C / SIGTERM does
+        except OSError as exc:
+            return _error(410, f"the loop process is gone: {exc}")
+        return web.json_response({"stopping": True, "who": who, "note": (
+            "controlled stop: the command ramps to 0 V over safety.stop_ramp_s, then the valve "
+            "is disabled; this is NOT an emergency stop")})
+
+    async def release(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        self.operator = None
+        return web.json_response({"released": True})
+
+    async def events(self, request: web.Request) -> web.Response:
+        return web.json_response({"events": read_events(self.recording)})
+
+    # capture
+    async def get_capture(self, request: web.Request) -> web.Response:
+        return web.json_response(self.capture.status())
+
+    async def post_capture(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        try:
+            spec = TriggerSpec.parse(strict_json(await self._body(request)),
+                                     self.tail.columns, self.rate_hz)
+        except (ValueError, UnicodeDecodeError) as exc:
+            return _error(400, str(exc)[:300])
+        self.capture.arm(spec)
+        return web.json_response(self.capture.status())
+
+    async def capture_force(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        self.capture.force()
+        return web.json_response(self.capture.status())
+
+    async def capture_stop(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        self.capture.disarm()
+        return web.json_response(self.capture.status())
+
+    # parameter sets
+    def live_toml(self) -> str:
+        return dumps(live_config(self.config, self.live),
+                     "ehss-rt: live parameter set (run it with: ehss-rt run THIS_FILE)")
+
+    async def get_live_set(self, request: web.Request) -> web.Response:
+        return web.Response(text=self.live_toml(), content_type="application/toml")
+
+    async def save_set(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        self.sets_saved += 1
+        path = self.recording.with_name(f"{self.recording.stem}.set-{self.sets_saved}.toml")
+        text = self.live_toml()
+        path.write_text(text)
+        log.info("console.set_saved", path=str(path), who=who)
+        return web.json_response({"path": str(path), "toml": text})
+
+    async def load_set(self, request: web.Request) -> web.Response:
+        who, refused = await self._write_gate(request)
+        if refused is not None:
+            return refused
+        try:
+            changes = changes_from(await self._body(request), self.tunables, self.live)
+        except (ChangeError, UnicodeDecodeError) as exc:
+            return _error(400, str(exc)[:300])
+        if not changes:
+            return web.json_response({"applied_cycle": None, "values": {},
+                                      "note": "the set matches the live values"})
+        return await self._change(changes, who)
+
+    async def diff_sets(self, request: web.Request) -> web.Response:
+        try:
+            body = strict_json(await self._body(request))
+            if not isinstance(body, dict) or not {"a", "b"} <= set(body):
+                raise ValueError('expected {"a": TOML text or "live", "b": ...}')
+            texts = [self.live_toml() if body[k] == "live" else body[k] for k in ("a", "b")]
+            if not all(isinstance(t, str) for t in texts):
+                raise ValueError("a and b must be TOML text")
+            return web.json_response({"diff": diff(*texts)})
+        except (ValueError, UnicodeDecodeError) as exc:
+            return _error(400, str(exc)[:300])
+
+    # WebSocket
+    async def websocket(self, request: web.Request) -> web.StreamResponse:
+        if not self._origin_ok(request):
+            return _error(403, "cross-origin WebSocket refused")
+        if len(self.clients) >= MAX_WS_CLIENTS:
+            return _error(503, "too many viewers")
+        ws = web.WebSocketResponse(max_msg_size=4096, heartbeat=10.0)
+        await ws.prepare(request)
+        info: dict[str, Any] = {"queue": asyncio.Queue(WS_QUEUE), "dropped": 0}
+        self.clients[ws] = info
+        await ws.send_str(json.dumps({"type": "hello", "channels": list(LIVE_CHANNELS),
+                                      "rate_hz": self.rate_hz, "bucket": self.bucket,
+                                      "health": self.health()}))
+        sender = asyncio.create_task(self._send(ws, info))
+        try:
+            async for msg in ws:  # the page sends nothing the console acts on
+                if msg.type == WSMsgType.ERROR:
+                    break
+        finally:
+            sender.cancel()
+            self.clients.pop(ws, None)
+        return ws
+
+    async def _send(self, ws: web.WebSocketResponse, info: dict[str, Any]) -> None:
+        q: asyncio.Queue[str] = info["queue"]
+        with contextlib.suppress(ConnectionError, asyncio.CancelledError):
+            while True:
+                text = await q.get()
+                if info["dropped"]:
+                    text = text[:-1] + f',"dropped_msgs":{info["dropped"]}}}'
+                await ws.send_str(text)
+
+    def app(self) -> web.Application:
+        app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[self.guard])
+        r = app.router
+        r.add_get("/", self.index)
+        r.add_static("/static/", STATIC, show_index=False)
+        r.add_get("/api/status", self.status)
+        r.add_get("/api/params", self.get_params)
+        r.add_post("/api/params", self.post_params)
+        r.add_post("/api/stop", self.post_stop)
+        r.add_post("/api/operator/release", self.release)
+        r.add_get("/api/events", self.events)
+        r.add_get("/api/capture", self.get_capture)
+        r.add_post("/api/capture", self.post_capture)
+        r.add_post("/api/capture/force", self.capture_force)
+        r.add_post("/api/capture/stop", self.capture_stop)
+        r.add_get("/api/sets/live", self.get_live_set)
+        r.add_post("/api/sets/save", self.save_set)
+        r.add_post("/api/sets/load", self.load_set)
+        r.add_post("/api/sets/diff", self.diff_sets)
+        r.add_get("/api/ws", self.websocket)
+        return app
+
+
+def _finite(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _demote() -> None:
+    """Started from a SCHED_FIFO loop, the console must not compete with it: SCHED_OTHER,
+    and off the loop's CPU when it is pinned to one."""
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        inherited = os.sched_getaffinity(0)
+        others = set(range(os.cpu_count() or 1)) - inherited
+        if others:
+            os.sched_setaffinity(0, others)
+    except (OSError, AttributeError):
+        pass
+
+
+async def serve(spec: dict[str, Any], ppid: int) -> int:
+    console = Console(spec)
+    loop = asyncio.get_running_loop()
+    runner = None
+    url = "-"
+    if spec["http"]:
+        runner = web.AppRunner(console.app(), access_log=None, handle_signals=False)
+        await runner.setup()
+        site = web.TCPSite(runner, spec["host"], spec["port"], reuse_address=True)
+        await site.start()
+        sock = site._server.sockets[0]  # type: ignore[union-attr]
+        console.port = sock.getsockname()[1]
+        shown = spec["host"] if ":" not in spec["host"] else f"[{spec['host']}]"
+        if shown in ("0.0.0.0", "[::]"):
+            shown = "127.0.0.1"
+        url = f"http://{shown}:{console.port}/"
+    os.write(1, f"ready {url}\n".encode())
+    os.close(1)
+
+    def on_stdin() -> None:
+        if not os.read(0, 4096):
+            console.stopped.set()  # the loop process closed the pipe or died
+
+    loop.add_reader(0, on_stdin)
+    ticker = asyncio.create_task(console.ticker())
+    while not console.stopped.is_set():
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(console.stopped.wait(), 0.5)
+        if os.getppid() != ppid:
+            console.stopped.set()
+    console.tick()  # the last rows, for a capture waiting on them
+    ticker.cancel()
+    for ws in list(console.clients):
+        with contextlib.suppress(Exception):
+            await ws.close()
+    if runner is not None:
+        await runner.cleanup()
+    console.mailbox.close()
+    console.tail.close()
+    if console.udp is not None:
+        console.udp.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    _demote()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the loop's to act on
+    p = argparse.ArgumentParser(prog="python -m ehss_rt.console.server")
+    p.add_argument("--ppid", type=int, required=True)
+    a = p.parse_args(argv)
+    line = sys.stdin.buffer.readline()
+    if not line:
+        return 1
+    spec = json.loads(line)
+    return asyncio.run(serve(spec, a.ppid))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
