@@ -45,6 +45,7 @@ WS_QUEUE = 100  # messages per client (~2 s at 50/s); beyond: drop the oldest
 OPERATOR_IDLE_S = 30.0
 ACK_TIMEOUT_S = 5.0
 DISPLAY_POINTS_PER_S = 250.0
+MAX_BUCKETS_PER_TICK = 50
 
 
 class RateLimit:
@@ -154,7 +155,10 @@ class Console:
         if saved is not None:
             log.info("console.capture", path=saved["path"], rows=saved["rows"])
         if self.clients:
-            msg = {"type": "data", **decimate(rows, self.tail.index, self.bucket),
+            # A virtual clock runs many times faster than real time: wider buckets then, so a
+            # browser never gets more than MAX_BUCKETS_PER_TICK per message.
+            bucket = max(self.bucket, -(-len(rows) // MAX_BUCKETS_PER_TICK))
+            msg = {"type": "data", **decimate(rows, self.tail.index, bucket),
                    "health": self.health()}
             text = json.dumps(msg)
             for info in self.clients.values():
@@ -216,7 +220,10 @@ class Console:
         scheme, _, given = auth.partition(" ")
         if scheme.lower() != "bearer":
             given = request.query.get("token", "") if request.method == "GET" else ""
-        return hmac.compare_digest(given.strip().encode(), self.token.encode())
+        given = given.strip().encode()
+        # the token as printed (NAME:SECRET) or the secret alone
+        return (hmac.compare_digest(given, self.token.encode())
+                or hmac.compare_digest(given, f"{self.token_name}:{self.token}".encode()))
 
     @web.middleware
     async def guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
