@@ -1,5 +1,6 @@
-"""Helpers for the console tests: a running loop with its console, driven from outside: ``ehss-rt run --console`` in a
-subprocess, its URL read from stderr, and a plain HTTP client (urllib) against it.
+"""Helpers for the console tests: a running loop with its console, driven from outside:
+``ehss-rt run --console`` in a subprocess, its URL read from stderr, and a plain HTTP client
+(urllib) against it.
 The clients here know the API from its documentation only: no import of the server."""
 
 from __future__ import annotations
