@@ -183,12 +183,13 @@ def _start_status(args: argparse.Namespace, cfg: dict[str, Any]) -> Any:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ehss_rt.report import control_metrics, export_csv, export_mat, plot
+    from ehss_rt.report import control_metrics, events_summary, export_csv, export_mat, plot
 
     path = Path(args.recording)
     if not path.is_file():
         raise ConfigError(f"recording not found: {path}")
     out: dict[str, Any] = control_metrics(path)
+    out["events"] = events_summary(path)
     if args.plot:
         out["plot"] = plot(path, args.plot)
     if args.csv:
@@ -198,9 +199,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(out)
     else:
+        events = out.pop("events")
         width = max(len(k) for k in out)
         for key, value in out.items():
             print(f"  {key:<{width}}  {value}")
+        for e in events:
+            print(f"  event  cycle {e.get('cycle')}  t {e.get('t_s')} s  {e.get('name')}: "
+                  f"{e.get('old')} -> {e.get('new')}  ({e.get('who')})"
+                  + (f"  {e['detail']}" if e.get("detail") else ""))
     return 0
 
 

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.recorder import read_recording
+from ehss_rt.recorder import read_events, read_recording
 from ehss_rt.safety import RUNNING, STOPPING
 
 
@@ -80,6 +80,7 @@ def plot(path: str | Path, png: str | Path, title: str = "") -> str:
     axes[2].set_yscale("log")
     axes[2].set_ylim(bottom=1.0)
     axes[2].legend(loc="upper right")
+    _mark_events(axes, read_events(path))
     cfg = header.get("config", {})
     ctrl = cfg.get("controller", {}).get("kind", "")
     axes[0].set_title(title or f"ehss-rt: {ctrl}, {header.get('clock', '')} clock, "
@@ -88,6 +89,28 @@ def plot(path: str | Path, png: str | Path, title: str = "") -> str:
     fig.savefig(png, dpi=110)
     plt.close(fig)
     return str(png)
+
+
+def _mark_events(axes: Any, events: list[dict[str, Any]]) -> None:
+    """A vertical line on every panel at each live change (and trip), labelled on the top one."""
+    for e in events:
+        if e.get("kind") == "state" and e.get("new") != "tripped":
+            continue
+        t = e.get("t_s")
+        if not isinstance(t, int | float):
+            continue
+        color = "C3" if e.get("kind") == "state" else "C2"
+        for ax in axes:
+            ax.axvline(t, color=color, lw=0.8, ls=":", alpha=0.9)
+        name = str(e.get("name", "")).removeprefix("controller.")
+        label = "trip" if e.get("kind") == "state" else f"{name} {e.get('old')}->{e.get('new')}"
+        axes[0].annotate(label, (t, 1.0), xycoords=("data", "axes fraction"), rotation=90,
+                         fontsize=7, va="top", ha="right", color=color)
+
+
+def events_summary(path: str | Path) -> list[dict[str, Any]]:
+    """The recording's event stream (live changes with who made them, state changes)."""
+    return read_events(path)
 
 
 def export_csv(path: str | Path, csv_path: str | Path) -> str:
