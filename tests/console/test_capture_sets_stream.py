@@ -43,8 +43,8 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     port = udp.getsockname()[1]
     run = live_run(clock="real", rate_hz=200.0, extra=["--stream", f"udp://127.0.0.1:{port}"])
     assert any(f"udp://127.0.0.1:{port}" in line for line in run.stderr)
-    status = run.wait_for(lambda s: s["state"] == "running" and s["cycle"] > 100,
-                          what="running")
+    run.wait_for(lambda s: s["state"] == "running" and s["cycle"] > 100,
+                 what="running")
 
     # -- PlotJuggler stream: one JSON object per datagram, loop timestamps, bounded rate
     got, t_end = [], time.monotonic() + 2.0
