@@ -74,11 +74,24 @@ class Binding:
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
+    """Map the loop's block and remove its name at once (both keep their mappings), so that
+    nothing is left in /dev/shm whoever dies first; no resource tracker involved."""
     if sys.version_info >= (3, 13):
-        return shared_memory.SharedMemory(name, track=False)  # type: ignore[call-arg]
-    shm = shared_memory.SharedMemory(name)
-    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+        shm = shared_memory.SharedMemory(name, track=False)  # type: ignore[call-arg]
+    else:
+        shm = shared_memory.SharedMemory(name)
+        resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+    _unlink(name)
     return shm
+
+
+def _unlink(name: str) -> None:
+    import _posixshmem  # the call SharedMemory.unlink makes, without the tracker
+
+    try:
+        _posixshmem.shm_unlink("/" + name.lstrip("/"))
+    except FileNotFoundError:
+        pass
 
 
 class NullMailbox:
@@ -111,6 +124,8 @@ class Mailbox:
                                                   track=False)
         else:
             self.shm = shared_memory.SharedMemory(name, create=True, size=SIZE)
+            # we unlink it ourselves (or the console does, once it has mapped it)
+            resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore
         self.name = name
         self.buf = self.shm.buf
         self.buf[:SIZE] = bytes(SIZE)
@@ -157,8 +172,10 @@ class Mailbox:
                     status = REFUSED_INVALID
                     break
                 entries.append((b, value))
-        olds = [b.get() for b, _ in entries] if status == APPLIED else []
-        if status == APPLIED:
+        if status != APPLIED:
+            entries = []  # all or nothing
+        olds = [b.get() for b, _ in entries]
+        if entries:
             for b, value in entries:  # all of them before this cycle's control step
                 b.set(value, t_s)
         for i, old in enumerate(olds):
@@ -194,10 +211,7 @@ class Mailbox:
         if buf is not None:
             buf.release()
         self.shm.close()
-        try:
-            self.shm.unlink()
-        except FileNotFoundError:
-            pass
+        _unlink(self.name)
 
 
 class MailboxClient:

@@ -112,3 +112,38 @@ def test_token_from_environment_and_refused_while_tripped(live_run, tmp_path):
     assert not [e for e in run.events() if e["kind"] == "param"]
     states = [e["new"] for e in run.events() if e["kind"] == "state"]
     assert "tripped" in states
+
+
+def _console_pid(parent: int) -> int:
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                ppid = int(f.read().rsplit(")", 1)[1].split()[1])
+            with open(f"/proc/{entry}/cmdline", "rb") as f:
+                cmd = f.read()
+        except OSError:
+            continue
+        if ppid == parent and b"ehss_rt.console.server" in cmd:
+            return int(entry)
+    raise AssertionError("no console process")
+
+
+def test_a_stuck_then_killed_console_changes_nothing_in_the_loop(live_run):
+    import signal
+    import time
+
+    run = live_run(clock="real", rate_hz=200.0, duration_s=6.0)
+    run.wait_for(lambda s: s["state"] == "running", what="running")
+    pid = _console_pid(run.proc.pid)
+    os.kill(pid, signal.SIGSTOP)  # stuck: the loop never waits on it
+    time.sleep(1.5)
+    os.kill(pid, signal.SIGKILL)  # and then gone
+    out, _ = run.proc.communicate(timeout=120)
+    assert run.proc.returncode == 0
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["trip"] is None
+    assert summary["cycles_expected"] == 6 * 200, summary
+    assert summary["rows_recorded"] == summary["cycles"]  # every cycle run is recorded
+    assert (run.recording.parent / "live.params.toml").exists()  # autosaved by the loop's side

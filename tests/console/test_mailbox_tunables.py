@@ -1,0 +1,197 @@
+"""The mailbox protocol, the change checks (fuzzed) and bumpless gain changes, in-process."""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ehss_rt.config import load_config
+from ehss_rt.console.mailbox import (
+    ACK_CYCLE,
+    ACK_SEQ,
+    ACK_STATUS,
+    APPLIED,
+    REFUSED_INVALID,
+    REFUSED_STATE,
+    Binding,
+    Mailbox,
+    MailboxClient,
+)
+from ehss_rt.console.server import strict_json
+from ehss_rt.console.tunables import ChangeError, check_changes, declared
+from ehss_rt.control import LevantDifferentiator, Pid, StaDo, SuperTwisting
+from ehss_rt.reference import Sine
+from ehss_rt.safety import RUNNING, STARTING, TRIPPED
+
+
+class FakeSupervisor:
+    def __init__(self) -> None:
+        self.state = STARTING
+        self.trip = None
+
+
+def _mailbox(values: dict[str, float]):
+    events: list[dict] = []
+    sup = FakeSupervisor()
+    bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
+                        (lambda v, t, n=name: values.__setitem__(n, v))) for name in values]
+    return Mailbox(bindings, sup, events.append), sup, events
+
+
+def _status(buf) -> tuple[int, int, int]:
+    return (struct.unpack_from("=Q", buf, ACK_SEQ)[0], struct.unpack_from("=Q", buf, ACK_STATUS)[0],
+            struct.unpack_from("=Q", buf, ACK_CYCLE)[0])
+
+
+def test_request_applied_atomically_at_the_boundary_and_acknowledged():
+    values = {"a": 1.0, "b": 2.0}
+    box, sup, events = _mailbox(values)
+    client = MailboxClient(box.name)
+    try:
+        seen, state = box.view[0], sup.state
+        assert box.view[0] == seen  # nothing to do: the loop's compare is false
+        seq = client.submit([(0, 3.0), (1, 4.0)], "op@127.0.0.1:1")
+        assert box.view[0] != seen and client.busy()
+        seen, state = box.service(7, 0.007, sup.state)
+        assert seen == seq and values == {"a": 3.0, "b": 4.0}
+        assert _status(box.buf) == (seq, APPLIED, 7) and not client.busy()
+        assert client.ack(2)["old"] == [1.0, 2.0]
+        assert [(e["name"], e["old"], e["new"], e["cycle"]) for e in events] == [
+            ("a", 1.0, 3.0, 7), ("b", 2.0, 4.0, 7)]
+        # out of the loop's own range (the console should have refused it): nothing applied
+        seq = client.submit([(0, 5.0), (1, 11.0)], "x")
+        box.service(8, 0.008, sup.state)
+        assert _status(box.buf)[:2] == (seq, REFUSED_INVALID) and values["a"] == 3.0
+        seq = client.submit([(5, 1.0)], "x")  # no such parameter
+        box.service(9, 0.009, sup.state)
+        assert _status(box.buf)[:2] == (seq, REFUSED_INVALID)
+        # the sequence byte wraps at 256 without a request being lost
+        for i in range(300):
+            seq = client.submit([(0, float(i % 10))], "x")
+            seen, state = box.service(10 + i, 0.0, sup.state)
+            assert seen == seq == box.view[0] and values["a"] == float(i % 10)
+    finally:
+        client.close()
+        box.close()
+
+
+def test_refused_while_tripped_and_the_trip_published():
+    values = {"a": 1.0}
+    box, sup, events = _mailbox(values)
+    client = MailboxClient(box.name)
+    try:
+        sup.state = RUNNING
+        box.service(10, 0.01, sup.state)
+        sup.state = TRIPPED
+        sup.trip = "position_limit: 0.31 m > 0.295 m (cycle 20, t = 0.020 s)"
+        seq = client.submit([(0, 2.0)], "x")
+        box.service(21, 0.021, sup.state)
+        assert _status(box.buf)[:2] == (seq, REFUSED_STATE) and values["a"] == 1.0
+        assert client.loop_status()["trip"].startswith("position_limit")
+        assert [e["new"] for e in events if e["kind"] == "state"] == ["running", "tripped"]
+    finally:
+        client.close()
+        box.close()
+
+
+def _tunables():
+    cfg = load_config(None, [])
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    ts = {t.name: t for t in declared(cfg, resolved)}
+    live = {"controller.sta.k1": 4.7, "controller.sta.k2": 0.01, "safety.u_max_v": 10.0,
+            "safety.position_min_m": 0.005, "safety.position_max_m": 0.295}
+    return ts, live
+
+
+json_values = st.recursive(
+    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,
+                                                                max_size=3), max_leaves=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dictionaries(st.sampled_from(["controller.sta.k1", "controller.sta.k2",
+                                        "safety.u_max_v", "safety.position_max_m", "bogus",
+                                        "controller.do.b0"]), json_values, max_size=4)
+       | json_values)
+def test_check_changes_only_passes_finite_values_in_range(changes):
+    ts, live = _tunables()
+    try:
+        clean = check_changes(changes, ts, live, position_m=0.1)
+    except ChangeError as exc:
+        assert str(exc)
+        return
+    assert clean and set(clean) <= set(ts)
+    for name, x in clean.items():
+        t = ts[name]
+        assert isinstance(x, float) and math.isfinite(x) and t.min <= x <= t.max
+        if t.tighten == "down":
+            assert x <= live.get(name, math.inf)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(max_size=60) | st.binary(max_size=60).map(lambda b: b.decode("latin-1")))
+def test_strict_json_raises_only_value_errors(text):
+    try:
+        value = strict_json(text)
+    except ValueError:
+        return
+    json.dumps(value, allow_nan=False)  # whatever it accepts is plain JSON
+
+
+def test_sta_gain_change_keeps_the_integrator():
+    law = SuperTwisting(4.7, 0.01, 1e-3)
+    for _ in range(100):
+        law.step(0.1, 0.05)
+    v = law.v
+    law.set_gains(k1=2.0, k2=0.05)
+    assert law.v == v
+    u = law.step(0.1, 0.05)
+    # Eq. 38 with the new k1 and the kept v (then v integrates with the new k2)
+    assert u == pytest.approx(v - 2.0 * math.sqrt(0.05) * -1.0)
+    with pytest.raises(ValueError):
+        law.set_gains(k1=math.nan)
+
+
+def test_sta_do_b0_change_keeps_the_compensation_voltage():
+    law = StaDo(4.7, 0.01, 1e-3, b0=0.008)
+    for i in range(500):
+        law.step(0.1, 0.05 + 1e-5 * i)
+    before = -law.rho_hat / law.b0
+    law.set_gains(b0=0.016)
+    assert -law.rho_hat / law.b0 == pytest.approx(before)
+
+
+def test_pid_ki_change_keeps_the_integral_term():
+    law = Pid(100.0, 2.0, 0.0, 0.02, 1e-3)
+    for _ in range(200):
+        law.step(0.1, 0.05)
+    term = law.ki * law.integral
+    law.set_gains(ki=8.0)
+    assert law.ki * law.integral == pytest.approx(term)
+
+
+def test_differentiator_bound_change_keeps_its_state():
+    d = LevantDifferentiator(1.0, 1e-3)
+    for i in range(100):
+        d.step(0.001 * i)
+    z, v = d.z, d.v
+    d.set_bound(4.0)
+    assert (d.z, d.v) == (z, v) and d.lam == 3.0 and d.alpha == pytest.approx(4.4)
+
+
+def test_sine_frequency_change_keeps_the_phase():
+    from ehss_rt.console.tunables import _sine_frequency
+
+    ref = Sine(0.01, 2.0, 0.0, 0.0)
+    ref.base_m = 0.1
+    tau = 1.3
+    x = ref.at(tau)
+    _sine_frequency(ref, tau, 2.0)  # 0.5 Hz -> 2 Hz at tau
+    assert ref.at(tau) == pytest.approx(x)
+    assert ref.omega == pytest.approx(4 * math.pi)
