@@ -179,7 +179,11 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         loop.recorder = recorder
         if live is not None:
             stack.callback(live.stop)
-            live.start(console, header, path, dry_run)  # type: ignore[arg-type]
+            try:
+                live.start(console, header, path, dry_run)  # type: ignore[arg-type]
+            except BaseException:
+                recorder.close()  # nothing ran: the recording is only its header
+                raise
         try:
             stats = loop.run()
         finally:

@@ -133,7 +133,8 @@ class ConsoleProcess:
             chunk = os.read(fd, 256)
             if not chunk:
                 code = self.proc.wait()
-                raise ConfigError(f"console failed to start (exit status {code}; see above)")
+                raise ConfigError(f"console failed to start (exit status {code}; its reason "
+                                  "is on the line above)")
             got += chunk
         self.proc.stdout.close()
         word, _, url = got.decode().strip().partition(" ")

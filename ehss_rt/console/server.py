@@ -474,6 +474,7 @@ class Console:
         app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[self.guard])
         r = app.router
         r.add_get("/", self.index)
+        r.add_get("/favicon.ico", lambda request: web.Response(status=204))
         r.add_static("/static/", STATIC, show_index=False)
         r.add_get("/api/status", self.status)
         r.add_get("/api/params", self.get_params)
@@ -521,7 +522,12 @@ async def serve(spec: dict[str, Any], ppid: int) -> int:
         runner = web.AppRunner(console.app(), access_log=None, handle_signals=False)
         await runner.setup()
         site = web.TCPSite(runner, spec["host"], spec["port"], reuse_address=True)
-        await site.start()
+        try:
+            await site.start()
+        except OSError as exc:
+            print(f"ehss-rt: error: console: cannot listen on {spec['host']}:{spec['port']}: "
+                  f"{exc.strerror or exc}", file=sys.stderr)
+            return 2
         sock = site._server.sockets[0]  # type: ignore[union-attr]
         console.port = sock.getsockname()[1]
         shown = spec["host"] if ":" not in spec["host"] else f"[{spec['host']}]"

@@ -30,10 +30,11 @@ class LiveRun:
     def __init__(self, cwd: Path, *, clock: str = "real", rate_hz: float = 200.0,
                  duration_s: float = 120.0, extra: list[str] | None = None,
                  console: str | None = "127.0.0.1:0", token: str | None = TOKEN,
-                 env: dict[str, str] | None = None, wait_url: bool = True) -> None:
+                 env: dict[str, str] | None = None, wait_url: bool = True,
+                 command: str = "run") -> None:
         self.cwd = cwd
         self.recording = cwd / "live.ehrec"
-        cmd = [sys.executable, "-m", "ehss_rt.cli", "run", "--record", str(self.recording),
+        cmd = [sys.executable, "-m", "ehss_rt.cli", command, "--record", str(self.recording),
                "--quiet", "--no-plot", "--json", "--clock", clock,
                "--duration", str(duration_s), "--set", f"loop.rate_hz={rate_hz}",
                "--set", "loop.overrun_max_total=1000000",

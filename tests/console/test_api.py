@@ -147,3 +147,14 @@ def test_a_stuck_then_killed_console_changes_nothing_in_the_loop(live_run):
     assert summary["cycles_expected"] == 6 * 200, summary
     assert summary["rows_recorded"] == summary["cycles"]  # every cycle run is recorded
     assert (run.recording.parent / "live.params.toml").exists()  # autosaved by the loop's side
+
+
+def test_dry_run_takes_the_console_too(live_run):
+    run = live_run(command="dry-run", clock="virtual", rate_hz=200.0, duration_s=3000.0)
+    status = run.wait_for(lambda s: s["state"] == "running", what="running")
+    assert status["dry_run"] is True
+    code, ack = run.post("/api/params", {"reference.amplitude_m": 0.05})
+    assert code == 200, ack
+    summary = run.finish()
+    assert summary["dry_run"] is True and summary["stopped_by_operator"] is True
+    assert [e["new"] for e in run.events() if e["kind"] == "param"] == [0.05]

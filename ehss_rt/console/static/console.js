@@ -14,7 +14,7 @@ const GROUPS = [
   { id: "velocity", title: "Velocity estimate [m/s]", on: false, series: [
     ["velocity_est_mps", "velocity_est", "#0a7b83"]] },
   { id: "rho", title: "Disturbance estimate rho_hat", on: false, series: [["rho_hat", "rho_hat", "#9a6700"]] },
-  { id: "timing", title: "TET and wake-up latency [µs]", on: true, series: [
+  { id: "timing", title: "TET and wake-up latency [µs, log]", on: true, log: true, series: [
     ["tet_us", "TET", "#1f6feb"], ["wake_latency_us", "wake latency", "#e8710a"]] },
   { id: "sensor", title: "Sensor status (0 ok, 1 stale, 2 fault)", on: false, series: [
     ["sensor_status", "sensor", "#6b7683"]] },
@@ -35,7 +35,9 @@ $("token").addEventListener("change", () => sessionStorage.setItem("ehss-token",
 function fmt(v, digits = 4) {
   if (v === null || v === undefined) return "–";
   if (typeof v !== "number") return String(v);
-  if (v !== 0 && (Math.abs(v) < 1e-3 || Math.abs(v) >= 1e5)) return v.toExponential(3);
+  if (v !== 0 && (Math.abs(v) < 1e-3 || Math.abs(v) >= 1e5)) {
+    return v.toExponential(digits - 1).replace(/\.?0+e/, "e").replace("e+", "e");
+  }
   return Number(v.toPrecision(digits)).toString();
 }
 
@@ -49,17 +51,40 @@ function makeChart(g) {
   $("plots").appendChild(box);
   const opts = {
     width: width(), height: g.id === "position" ? 200 : 150,
-    scales: { x: { time: false }, y: { range: (u, lo, hi) => yRange(g.id, lo, hi) } },
+    scales: { x: { time: false }, y: g.log ? { distr: 3 } :
+      { range: (u, lo, hi) => yRange(g.id, lo, hi) } },
     series: [{ label: "t", value: (u, v) => v == null ? "–" :
       `${v.toFixed(3)} s · cycle ${Math.round(v * ehss.rate)}` }].concat(g.series.map(
       ([ch, label, color, dash]) => ({ label, stroke: color, width: 1.25, dash,
         value: (u, v) => fmt(v), spanGaps: false }))),
-    axes: [{ size: 30 }, { size: 62, values: (u, ticks) => ticks.map((v) => fmt(v, 3)) }],
+    axes: [{ size: 36, label: "t [s] (loop time)", labelSize: 14, labelFont: "11px system-ui" },
+      { size: 62, values: (u, ticks) => ticks.map((v) => v == null ? "" : fmt(v, 3)),
+        splits: g.log ? (u, ai, lo, hi) => [1, 10, 100, 1e3, 1e4, 1e5, 1e6].filter(
+          (v) => v >= lo && v <= hi) : undefined }],
+    plugins: [markers()],
     cursor: { drag: { x: true, y: false } },
     legend: { live: true },
   };
   const data = [[]].concat(g.series.map(() => []));
   ehss.charts[g.id] = new uPlot(opts, data, box);
+}
+
+// A dotted line at every live change (green) and trip (red) from the audit trail.
+function markers() {
+  return { hooks: { draw: [(u) => {
+    const ctx = u.ctx, top = u.bbox.top, h = u.bbox.height;
+    ctx.save();
+    ctx.setLineDash([3, 3]);
+    ctx.lineWidth = 1.5;
+    for (const e of ehss.events || []) {
+      if (e.kind === "state" && e.new !== "tripped") continue;
+      const x = u.valToPos(Number(e.t_s), "x", true);
+      if (!(x >= u.bbox.left && x <= u.bbox.left + u.bbox.width)) continue;
+      ctx.strokeStyle = e.kind === "state" ? "#c62828" : "#1a7f37";
+      ctx.beginPath(); ctx.moveTo(x, top); ctx.lineTo(x, top + h); ctx.stroke();
+    }
+    ctx.restore();
+  }] } };
 }
 
 function yRange(id, lo, hi) {
@@ -95,6 +120,7 @@ function columns(g, t0, t1, px) {
         if (lo !== null && (a === null || lo < a)) a = lo;
         if (hi !== null && (b === null || hi > b)) b = hi;
       }
+      if (g.log) { a = a === null ? null : Math.max(1, a); b = b === null ? null : Math.max(1, b); }
       ys[s].push(a, b);
     });
   }
@@ -209,11 +235,12 @@ async function loadParams() {
     let tr = body.querySelector(`tr[data-name="${name}"]`);
     if (!tr) {
       tr = document.createElement("tr"); tr.dataset.name = name;
-      const lo = p.min_exclusive ? "(" : "[", tight = p.tighten ? ` · only ${p.tighten === "down" ? "lower" : "higher"}` : "";
+      const lo = p.min_exclusive ? "(" : "[", tight = p.tighten ? (p.tighten === "down" ? " ↓" : " ↑") : "";
       tr.innerHTML = `<td class="name"></td><td class="live"></td><td><input></td><td class="range"></td>`;
       tr.querySelector(".name").textContent = name.replace(/^controller\./, "");
       tr.querySelector(".name").title = `${name}: ${p.doc}`;
       tr.querySelector(".range").textContent = `${lo}${fmt(p.min)}, ${fmt(p.max)}] ${p.unit}${tight}`;
+      if (p.tighten) tr.querySelector(".range").title = "a limit: may only be tightened while live";
       const inp = tr.querySelector("input");
       inp.name = name; inp.inputMode = "decimal";
       inp.addEventListener("input", () => inp.classList.toggle("edited", inp.value.trim() !== ""));
@@ -254,6 +281,7 @@ $("stop-confirm").onclick = async () => {
 async function loadEvents() {
   const r = await api("GET", "/api/events");
   if (!r.ok) return;
+  ehss.events = r.data.events;
   const ol = $("events"); ol.innerHTML = "";
   for (const e of r.data.events.slice().reverse()) {
     const li = document.createElement("li");

@@ -1,0 +1,40 @@
+"""Command-line errors of the console: one line on stderr, exit code 2, nothing moved."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+import pytest
+
+
+def _run(*args: str, cwd) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "ehss_rt.cli", "run", "--clock", "virtual",
+                           "--duration", "0.5", "--quiet", "--no-plot", *args],
+                          capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--console", "notaport"], "expected [HOST:]PORT"),
+    (["--console", "127.0.0.1:70000"], "port must be"),
+    (["--stream", "tcp://127.0.0.1:9870"], "expected udp://HOST:PORT"),
+    (["--console", "0", "--console-token", "short"], "at least 8 characters"),
+    (["--console", "0", "--set", "record.enabled=false"], "need the recording"),
+])
+def test_bad_console_options_are_one_line_and_exit_2(tmp_path, args, says):
+    r = _run(*args, cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and says in lines[0], r.stderr
+
+
+def test_a_port_in_use_is_a_clear_error(tmp_path):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = _run("--console", f"127.0.0.1:{port}", "--record", str(tmp_path / "r.ehrec"),
+                 cwd=tmp_path)
+    assert r.returncode == 2
+    assert "cannot listen on 127.0.0.1:" in r.stderr and "Traceback" not in r.stderr

@@ -1,0 +1,197 @@
+"""Console benchmark: what the console and a browser cost the loop, and how fresh the page is.
+
+    python tools/bench_console.py [--seconds 10] [--repeats 3] [--rate 1000] [--screenshot PNG]
+
+Alternating runs in one invocation (off, on, off, on, ...), so both modes see the same
+machine load: each run is ``ehss-rt run`` on the real clock; "on" adds ``--console`` and a
+headless Chromium (Debian's, through its chromedriver) showing the page. Figures:
+
+- loop TET p99 with the console + browser over without (median of the runs; goal <= 1.1x),
+  from each recording over its last ``--seconds`` of loop time: by then the browser is
+  attached and the gain changes are made (each run lasts ``--seconds`` + WARMUP_S);
+- loop row -> browser latency: at each WebSocket message the page takes Date.now() minus the
+  wall time of the newest row's deadline (the loop's first deadline, published in the
+  mailbox, plus t_s) (goal p99 <= 100 ms);
+- change -> applied, in cycles: the cycle that first used a new gain minus the cycle that was
+  running when the console wrote it to the mailbox (goal <= 2).
+
+Prints one JSON object. On a shared VM the figures are noisy: compare ratios from one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import shutil
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ehss_rt.recorder import column, read_recording
+
+SECRET = "bench-console-token"
+WARMUP_S = 8.0  # loop time for the console and the browser to come up, not measured
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def _post(url: str, body: dict[str, Any]) -> dict[str, Any]:
+    req = urllib.request.Request(url, data=json.dumps(body).encode(), method="POST",
+                                 headers={"Authorization": f"Bearer {SECRET}"})
+    with urllib.request.urlopen(req, timeout=30) as r:
+        return json.loads(r.read())
+
+
+def _browser(width: int = 1500, height: int = 1250) -> Any:
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver_path = shutil.which("chromedriver") or "/usr/bin/chromedriver"
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                f"--window-size={width},{height}", "--hide-scrollbars"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
+
+
+def _wait_loop_time(driver: Any, t_s: float) -> None:
+    deadline = time.monotonic() + t_s + 30
+    while time.monotonic() < deadline and (driver.execute_script("return ehss.lastT") or 0) < t_s:
+        time.sleep(0.05)
+
+
+def one_run(tmp: Path, i: int, seconds: float, rate: float, console: bool,
+            screenshot: str | None) -> dict[str, Any]:
+    rec = tmp / f"run{i}.ehrec"
+    cmd = [sys.executable, "-m", "ehss_rt.cli", "run", "--duration", str(seconds + WARMUP_S),
+           "--json",
+           "--quiet", "--no-plot", "--record", str(rec), "--set", f"loop.rate_hz={rate}",
+           "--set", "loop.overrun_max_total=1000000",
+           "--set", "loop.overrun_max_consecutive=100000"]
+    if console:
+        cmd += ["--console", "127.0.0.1:0", "--console-token", SECRET]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: list[str] = []
+    url_seen = threading.Event()
+    url: list[str] = []
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            m = re.search(r"console: (http://\S+)", line)
+            if m and not url:
+                url.append(m.group(1).rstrip("/"))
+                url_seen.set()
+        url_seen.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    out: dict[str, Any] = {"console": console}
+    driver = None
+    try:
+        if console:
+            url_seen.wait(60)
+            base = url[0]
+            driver = _browser()
+            driver.get(base + "/")
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and not driver.execute_script(
+                    "return window.ehss && ehss.lastCycle > 0"):
+                time.sleep(0.1)
+            attached_t_s = driver.execute_script("return ehss.lastT")
+            out["attached_t_s"] = attached_t_s
+            hand_over = []
+            for k, k1 in enumerate((4.5, 4.7, 4.6, 4.7, 4.8, 4.7)):
+                ack = _post(base + "/api/params", {"controller.sta.k1": k1})
+                if "queued_cycle" in ack:
+                    hand_over.append(ack["applied_cycle"] - ack["queued_cycle"])
+                time.sleep(0.4 if k < 5 else 0.1)
+            if screenshot:  # a new step target late in the run, so the picture shows one
+                driver.find_element("id", "token").send_keys(SECRET)
+                _wait_loop_time(driver, WARMUP_S + seconds - 7.0)
+                _post(base + "/api/params", {"reference.amplitude_m": 0.12})
+                _wait_loop_time(driver, WARMUP_S + seconds - 1.0)
+                driver.save_screenshot(screenshot)
+            out["hand_over_cycles"] = hand_over
+            out["latency_ms"] = driver.execute_script("return ehss.latencies.slice(20)")
+        stdout, _ = proc.communicate(timeout=seconds + 120)
+    finally:
+        if driver is not None:
+            driver.quit()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            proc.wait(60)
+    summary = json.loads(stdout.strip().splitlines()[-1])
+    header, data = read_recording(rec)
+    t = column(data, header, "t_s")
+    tet = column(data, header, "tet_us")[t >= WARMUP_S]
+    out.update({"tet_p99_us": float(np.percentile(tet, 99)),
+                "tet_p50_us": float(np.percentile(tet, 50)),
+                "overruns": summary["overruns"], "cycles": summary["cycles"]})
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--rate", type=float, default=1000.0)
+    p.add_argument("--screenshot", metavar="PNG", help="save the page of the last run")
+    a = p.parse_args()
+    runs: list[dict[str, Any]] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(a.repeats):
+            for console in (False, True):
+                last = r == a.repeats - 1 and console
+                runs.append(one_run(Path(tmp), len(runs), a.seconds, a.rate, console,
+                                    a.screenshot if last else None))
+                print(f"run {len(runs)}: console={console} TET p99 "
+                      f"{runs[-1]['tet_p99_us']:.1f} us", file=sys.stderr)
+    off = [r["tet_p99_us"] for r in runs if not r["console"]]
+    on = [r["tet_p99_us"] for r in runs if r["console"]]
+    lat = [x for r in runs if r["console"] for x in r["latency_ms"]]
+    hand = [x for r in runs if r["console"] for x in r["hand_over_cycles"]]
+    result = {
+        "date": time.strftime("%Y-%m-%d"), "machine": f"{platform.node()} "
+        f"({os.cpu_count()} CPUs, Python {platform.python_version()})",
+        "seconds": a.seconds, "repeats": a.repeats, "rate_hz": a.rate,
+        "tet_p99_us": {"off_median": statistics.median(off), "on_median": statistics.median(on),
+                       "ratio": statistics.median(on) / statistics.median(off),
+                       "off": off, "on": on},
+        "tet_p50_us": {"off_median": statistics.median(r["tet_p50_us"] for r in runs
+                                                       if not r["console"]),
+                       "on_median": statistics.median(r["tet_p50_us"] for r in runs
+                                                      if r["console"])},
+        "row_to_browser_ms": {"p50": _percentile(lat, 0.5), "p99": _percentile(lat, 0.99),
+                              "max": max(lat) if lat else None, "samples": len(lat)},
+        "change_to_applied_cycles": {"max": max(hand) if hand else None,
+                                     "median": statistics.median(hand) if hand else None,
+                                     "samples": hand},
+        "overruns": {"off": [r["overruns"] for r in runs if not r["console"]],
+                     "on": [r["overruns"] for r in runs if r["console"]]},
+    }
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
