@@ -131,44 +131,57 @@ def test_cross_origin_and_foreign_host_are_refused(run):
     assert _k1(run) == 4.7
 
 
-def _ws_handshake(url: str, origin: str | None) -> tuple[int, socket.socket, str]:
+class _Socket:
+    """A socket with the bytes read past what was asked for kept for the next read."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock, self.buf = sock, b""
+
+    def until(self, marker: bytes) -> bytes:
+        while marker not in self.buf:
+            chunk = self.sock.recv(4096)
+            assert chunk, "connection closed"
+            self.buf += chunk
+        head, _, self.buf = self.buf.partition(marker)
+        return head
+
+    def exact(self, n: int) -> bytes:
+        while len(self.buf) < n:
+            chunk = self.sock.recv(4096)
+            assert chunk, "connection closed"
+            self.buf += chunk
+        out, self.buf = self.buf[:n], self.buf[n:]
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _ws_handshake(url: str, origin: str | None) -> tuple[int, _Socket, str]:
     u = urlsplit(url)
-    sock = socket.create_connection((u.hostname, u.port), timeout=10)
+    sock = _Socket(socket.create_connection((u.hostname, u.port), timeout=10))
     key = base64.b64encode(os.urandom(16)).decode()
     lines = ["GET /api/ws HTTP/1.1", f"Host: {u.netloc}", "Upgrade: websocket",
              "Connection: Upgrade", f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
     if origin:
         lines.append(f"Origin: {origin}")
-    sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
-    head = b""
-    while b"\r\n\r\n" not in head:
-        chunk = sock.recv(4096)
-        if not chunk:
-            break
-        head += chunk
+    sock.sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+    head = sock.until(b"\r\n\r\n")
     status = int(head.split(b" ", 2)[1])
     expected = base64.b64encode(hashlib.sha1(
         (key + "258EAFA5-E914-47DA-95CA-C5AB0DC85B11").encode()).digest()).decode()
     return status, sock, expected if status == 101 and expected.encode() in head else ""
 
 
-def _read_frame(sock: socket.socket) -> bytes:
-    def exact(n: int) -> bytes:
-        out = b""
-        while len(out) < n:
-            chunk = sock.recv(n - len(out))
-            assert chunk, "connection closed"
-            out += chunk
-        return out
-
-    b0, b1 = exact(2)
+def _read_frame(sock: _Socket) -> bytes:
+    b0, b1 = sock.exact(2)
     n = b1 & 0x7F
     if n == 126:
-        n = int.from_bytes(exact(2), "big")
+        n = int.from_bytes(sock.exact(2), "big")
     elif n == 127:
-        n = int.from_bytes(exact(8), "big")
+        n = int.from_bytes(sock.exact(8), "big")
     assert b0 & 0x0F == 1  # a text frame
-    return exact(n)
+    return sock.exact(n)
 
 
 def test_websocket_checks_origin_and_streams(run):
