@@ -129,7 +129,7 @@ def one_run(tmp: Path, i: int, seconds: float, rate: float, console: bool,
                 driver.find_element("id", "token").send_keys(SECRET)
                 _wait_loop_time(driver, WARMUP_S + seconds - 7.0)
                 _post(base + "/api/params", {"reference.amplitude_m": 0.12})
-                _wait_loop_time(driver, WARMUP_S + seconds - 1.0)
+                _wait_loop_time(driver, WARMUP_S + seconds - 3.0)
                 driver.save_screenshot(screenshot)
             out["hand_over_cycles"] = hand_over
             out["latency_ms"] = driver.execute_script("return ehss.latencies.slice(20)")

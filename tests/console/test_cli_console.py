@@ -38,3 +38,25 @@ def test_a_port_in_use_is_a_clear_error(tmp_path):
                  cwd=tmp_path)
     assert r.returncode == 2
     assert "cannot listen on 127.0.0.1:" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_stream_without_the_console_page(tmp_path):
+    import json
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as udp:
+        udp.bind(("127.0.0.1", 0))
+        udp.settimeout(0.5)
+        port = udp.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "ehss_rt.cli", "run", "--duration", "3",
+                            "--set", "loop.rate_hz=200", "--quiet", "--no-plot", "--record",
+                            str(tmp_path / "r.ehrec"), "--stream", f"udp://127.0.0.1:{port}"],
+                           capture_output=True, text=True, timeout=120, cwd=tmp_path)
+        got = []
+        while True:
+            try:
+                got.append(json.loads(udp.recv(65536)))
+            except TimeoutError:
+                break
+    assert r.returncode == 0, r.stderr
+    assert "console: http://" not in r.stderr and f"udp://127.0.0.1:{port}" in r.stderr
+    assert len(got) > 20 and all("timestamp" in g for g in got)

@@ -152,7 +152,9 @@ function trim() {
 
 // ---- live data ----------------------------------------------------------------------
 function connect() {
-  const ws = new WebSocket(`ws://${location.host}/api/ws`);
+  // from another host, viewing needs the token too (a browser cannot set headers on a WebSocket)
+  const tok = $("token").value.trim();
+  const ws = new WebSocket(`ws://${location.host}/api/ws` + (tok ? "?token=" + encodeURIComponent(tok) : ""));
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     if (m.type === "hello") {
@@ -177,7 +179,7 @@ function connect() {
     health(h);
     trim();
   };
-  ws.onclose = () => { setState("gone"); setTimeout(connect, 1000); };
+  ws.onclose = () => { setState("disconnected"); setTimeout(connect, 1000); };
 }
 
 function setState(s) { const b = $("state"); b.textContent = s; b.className = "badge " + s; }
