@@ -183,13 +183,14 @@ def _start_status(args: argparse.Namespace, cfg: dict[str, Any]) -> Any:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ehss_rt.report import control_metrics, events_summary, export_csv, export_mat, plot
+    from ehss_rt.recorder import read_events
+    from ehss_rt.report import control_metrics, export_csv, export_mat, plot
 
     path = Path(args.recording)
     if not path.is_file():
         raise ConfigError(f"recording not found: {path}")
     out: dict[str, Any] = control_metrics(path)
-    out["events"] = events_summary(path)
+    out["events"] = read_events(path)
     if args.plot:
         out["plot"] = plot(path, args.plot)
     if args.csv:

@@ -108,11 +108,6 @@ def _mark_events(axes: Any, events: list[dict[str, Any]]) -> None:
                          fontsize=7, va="top", ha="right", color=color)
 
 
-def events_summary(path: str | Path) -> list[dict[str, Any]]:
-    """The recording's event stream (live changes with who made them, state changes)."""
-    return read_events(path)
-
-
 def export_csv(path: str | Path, csv_path: str | Path) -> str:
     header, data = read_recording(path)
     np.savetxt(csv_path, data, delimiter=",", header=",".join(header["columns"]), comments="",

@@ -204,15 +204,22 @@ def test_websocket_checks_origin_and_streams(run):
 
 
 def test_a_flood_is_cut_off_and_never_reaches_the_loop(run):
+    from concurrent.futures import ThreadPoolExecutor
+
     _settle_rate_limit()
     before = [e for e in run.events() if e["kind"] == "param"]
-    codes = [run.post("/api/params", {K1: 4.7 + 0.001 * (i % 2)})[0] for i in range(40)]
-    assert codes.count(429) >= 20, codes
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(6) as pool:
+        codes = list(pool.map(lambda i: run.post("/api/params", {K1: 4.7 + 0.001 * (i % 2)})[0],
+                              range(60)))
+    elapsed = time.monotonic() - t0
     accepted = codes.count(200)
-    assert 1 <= accepted <= 15
+    assert set(codes) <= {200, 409, 429}, codes  # 409: the previous change still in flight
+    assert codes.count(429) >= 10, codes
+    assert 1 <= accepted <= 10 + 5 * elapsed + 1  # burst 10, then 5 a second
     time.sleep(0.5)  # the writer's flush
     after = [e for e in run.events() if e["kind"] == "param"]
-    assert len(after) - len(before) == accepted
+    assert len(after) - len(before) == accepted  # only what was accepted reached the loop
     _settle_rate_limit()
     assert run.post("/api/params", {K1: 4.7})[0] == 200
 
