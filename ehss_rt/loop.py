@@ -145,8 +145,6 @@ class Loop:
         self.work_injector = work_injector  # fault injection: extra work inside the cycle
         self.stop = stop or StopRequests()
         self.stop_baseline = stop_baseline  # stops counted before this run are not its own
-        self.stats = LoopStats()
-        self.t_enable_s = 0.0
         # Live parameter changes (ehss_rt.console.mailbox): without a console, a byte that
         # never changes, so the cycle is the same code either way.
         if mailbox is None:
@@ -154,6 +152,8 @@ class Loop:
 
             mailbox = NullMailbox()
         self.mailbox = mailbox
+        self.stats = LoopStats()
+        self.t_enable_s = 0.0
 
     def run(self) -> LoopStats:
         clock, sensor, valve, ctrl = self.clock, self.sensor, self.valve, self.controller
@@ -165,11 +165,11 @@ class Loop:
         period, dt, n_cycles = self.period_ns, self.dt_s, self.n_cycles
         signals_seen = self.stop_baseline
         record_us = 0.0
+        wall0 = time.perf_counter()
+        start = clock.now_ns() + period
         mailbox = self.mailbox
         request = mailbox.view  # byte 0: the console's request number
         request_seen, state_seen = request[0], sup.state
-        wall0 = time.perf_counter()
-        start = clock.now_ns() + period
         mailbox.started(start, period)
         k = 0
         while k < n_cycles and sup.cycles_left != 0:
