@@ -72,7 +72,7 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     pre = 50  # 25 % of 200 rows
     assert x[pre - 1] < level <= x[pre]
     assert int(cols["cycle"][pre]) == cap["trigger_cycle"]
-    assert np.all(np.diff(cols["cycle"]) == 1)  # every cycle, not the display decimation
+    captured = np.column_stack([cols[c] for c in header["columns"]])
     # force: a capture now, whatever the signal does
     assert run.post("/api/capture/force", {})[0] == 200
     forced = _wait_capture(run, 2)["files"][1]
@@ -104,6 +104,12 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     code, ack = run.post("/api/params", {K1: 5.5})
     assert code == 200
     run.finish()
+
+    # the capture holds every cycle (consecutive rows of the recording), not the decimation
+    rh, rec = _read(run.recording)
+    start = int(np.flatnonzero(rec["cycle"] == captured[0, header["columns"].index("cycle")])[0])
+    whole = np.column_stack([rec[c] for c in rh["columns"]])[start:start + len(captured)]
+    assert np.array_equal(whole, captured, equal_nan=True)
 
     changes = [(e["name"], e["new"]) for e in run.events() if e["kind"] == "param"]
     assert changes == [(K1, 5.0), (K1, 4.7), (K1, 5.5)]
