@@ -89,9 +89,11 @@ def declared(cfg: dict[str, Any], resolved: dict[str, Any]) -> list[Tunable]:
                       exclusive=True)]
     ref_kind = cfg["reference"]["kind"]
     stroke = SAFETY["position_max_m"].max or 0.3
-    if ref_kind in ("step", "pulse", "sine", "ramp"):
+    if ref_kind in ("step", "pulse", "sine"):
         out.append(_ref("amplitude_m", -stroke, stroke,
-                        "step target (from the base), pulse / sine amplitude, ramp travel"))
+                        "step target (from the base), pulse / sine amplitude"))
+    if ref_kind == "ramp":
+        out.append(_ref("amplitude_m", 0.0, stroke, "ramp travel (a bound on |travel|)"))
     out.append(_ref("offset_m", -stroke, stroke))
     if ref_kind == "sine":
         out.append(Tunable("reference.frequency_hz", "Hz", 1e-3, 50.0,
@@ -202,10 +204,15 @@ def _accessors(name: str, ctrl: Any, ref: Any, sup: Any, loop: Any) -> tuple[Any
         if key == "frequency_hz":
             return (lambda: ref.omega / (2.0 * math.pi)), (
                 lambda v, t: _sine_frequency(ref, t - loop.t_enable_s, v))
-        return (lambda: getattr(ref, key)), (lambda v, t: setattr(ref, key, v))
+        attr = _REFERENCE_ATTRS.get((type(ref).__name__, key), key)
+        return (lambda: getattr(ref, attr)), (lambda v, t: setattr(ref, attr, v))
     attr = {"u_max_v": "u_max", "position_min_m": "pos_min", "position_max_m": "pos_max",
             "velocity_max_mps": "vel_max"}[key]
     return (lambda: getattr(sup, attr)), (lambda v, t: setattr(sup, attr, v))
+
+
+# Where a reference keeps a config key under another name (a ramp's travel is a bound).
+_REFERENCE_ATTRS = {("Ramp", "rate_mps"): "slope_mps", ("Ramp", "amplitude_m"): "limit_m"}
 
 
 def _sine_frequency(ref: Any, tau: float, hz: float) -> None:

@@ -195,3 +195,60 @@ def test_sine_frequency_change_keeps_the_phase():
     _sine_frequency(ref, tau, 2.0)  # 0.5 Hz -> 2 Hz at tau
     assert ref.at(tau) == pytest.approx(x)
     assert ref.omega == pytest.approx(4 * math.pi)
+
+
+@pytest.mark.parametrize("kind, sets", [
+    ("step", ["reference.kind=\"step\""]),
+    ("pulse", ["reference.kind=\"pulse\""]),
+    ("sine", ["reference.kind=\"sine\"", "reference.period_s=2.0"]),
+    ("ramp", ["reference.kind=\"ramp\"", "reference.rate_mps=0.01"]),
+])
+def test_every_reference_tunable_changes_what_the_reference_gives(kind, sets):
+    """Set each declared reference tunable through its binding and see at() move by what the
+    shape's formula says (amplitude, offset, frequency, ramp rate and travel)."""
+    from ehss_rt.console.tunables import bind
+    from ehss_rt.reference import make_reference
+
+    cfg = load_config(None, sets)
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    ts = [t for t in declared(cfg, resolved) if t.name.startswith("reference.")]
+    assert ts
+    for t in ts:
+        ref = make_reference(cfg["reference"])
+        ref.base_m = 0.1
+        (b,) = bind([t], None, ref, None, type("L", (), {"t_enable_s": 0.0})())
+        tau = 0.3  # inside the first pulse / ramp, a quarter-ish into the sine
+        before = ref.at(tau)
+        new = {"reference.amplitude_m": 0.02, "reference.offset_m": 0.01,
+               "reference.frequency_hz": 1.0, "reference.rate_mps": 0.02}[t.name]
+        if (kind, t.name) == ("ramp", "reference.amplitude_m"):
+            new = 0.002  # below the 0.003 m travelled by then: the bound shows
+        b.set(new, tau)
+        assert b.get() == pytest.approx(new)
+        after = ref.at(tau)
+        expected = {
+            ("step", "reference.amplitude_m"): 0.1 + 0.02,
+            ("pulse", "reference.amplitude_m"): 0.1 + 0.02,
+            ("sine", "reference.amplitude_m"): 0.1 + 0.02 * math.sin(2 * math.pi * tau / 2.0),
+            ("sine", "reference.frequency_hz"): before,  # phase kept at the change
+            ("ramp", "reference.rate_mps"): 0.1 + 0.02 * tau,
+            ("ramp", "reference.amplitude_m"): 0.1 + 0.002,
+        }.get((kind, t.name), before + 0.01)  # the offset adds to every shape
+        assert after == pytest.approx(expected), (kind, t.name)
+
+
+@pytest.mark.parametrize("kind", ["sta", "sta_do", "ntsm", "pid"])
+def test_every_gain_tunable_reaches_the_law(kind):
+    from ehss_rt.console.tunables import bind
+    from ehss_rt.control import make_controller
+
+    cfg = load_config(None, [f"controller.kind=\"{kind}\""])
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    law = make_controller(resolved, 1e-3, 10.0)
+    gains = [t for t in declared(cfg, resolved) if t.name.startswith("controller.")]
+    assert len(gains) >= 2
+    for b in bind(gains, law, None, None, None):
+        new = b.get() * 1.5 + 0.01
+        b.set(new, 0.0)
+        assert b.get() == pytest.approx(new), b.name
+    law.step(0.1, 0.05)  # still steps
