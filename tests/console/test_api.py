@@ -145,7 +145,7 @@ def test_a_stuck_then_killed_console_changes_nothing_in_the_loop(live_run):
     assert run.proc.returncode == 0
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["trip"] is None
-    assert summary["cycles_expected"] == 6 * 200, summary
+    assert summary["cycles_planned"] == 6 * 200, summary
     assert summary["rows_recorded"] == summary["cycles"]  # every cycle run is recorded
     assert (run.recording.parent / "live.params.toml").exists()  # autosaved by the loop's side
 
