@@ -223,8 +223,11 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     if console is not None and path is None:
         raise ConfigError("--console/--stream need the recording (record.enabled = true): "
                           "the console watches the loop through it")
-    live = _LiveTuning(cfg, controller_cfg, controller, reference, supervisor, loop) if (
-        console is not None) else None
+    live = None
+    if console is not None:
+        from ehss_rt.console.live import LiveTuning
+
+        live = LiveTuning(cfg, controller_cfg, controller, reference, supervisor, loop)
 
     header: dict[str, Any] = {
         "config": public(cfg), "versions": package_versions(), "dry_run": dry_run,
@@ -270,7 +273,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         if live is not None:
             stack.callback(live.stop)
             try:
-                live.start(console, header, path, dry_run)  # type: ignore[arg-type]
+                live.start(console, path, dry_run)  # type: ignore[arg-type]
             except BaseException:
                 recorder.close()  # nothing ran: the recording is only its header
                 raise
@@ -314,65 +317,6 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         stopped_by_operator=STOP.count > stop_baseline,
         valve_safe_confirmed=sup.valve_unsafe_reason is None,
         valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors)
-
-
-class _LiveTuning:
-    """The console's loop-process side: tunables bound to the live objects, the mailbox,
-    the console process, and the final parameter set saved beside the recording."""
-
-    def __init__(self, cfg: dict[str, Any], controller_cfg: dict[str, Any], controller: Any,
-                 reference: Any, supervisor: Supervisor, loop: Loop) -> None:
-        from ehss_rt.console.mailbox import Mailbox
-        from ehss_rt.console.tunables import bind, declared
-
-        self.cfg, self.controller_cfg = cfg, controller_cfg
-        self.tunables = declared(cfg, controller_cfg)
-        self.bindings = bind(self.tunables, controller, reference, supervisor, loop)
-        self.loop = loop
-        self.mailbox = Mailbox(self.bindings, supervisor, self._event)
-        loop.mailbox = self.mailbox
-        self.process: Any = None
-
-    def _event(self, event: dict[str, Any]) -> None:
-        self.loop.recorder.event(event)  # the one place an audit event enters the recording
-
-    def values(self) -> dict[str, float]:
-        return {b.name: b.get() for b in self.bindings}
-
-    def config(self) -> dict[str, Any]:
-        return {**public(self.cfg), "controller": {**self.cfg["controller"],
-                                                   "do": self.controller_cfg["do"]}}
-
-    def start(self, options: Any, header: dict[str, Any], path: Path, dry_run: bool) -> None:
-        from ehss_rt.console import ConsoleProcess, announce
-
-        values = self.values()
-        spec = {"mailbox": self.mailbox.name, "recording": str(path.resolve()),
-                "rate_hz": self.cfg["loop"]["rate_hz"], "config": self.config(),
-                "tunables": [t.describe(values[t.name]) for t in self.tunables],
-                "dry_run": dry_run, "clock": self.cfg["loop"]["clock"]}
-        self.process = ConsoleProcess(options, spec)
-        url = self.process.start()
-        log.info("console.start", url=url, stream=options.stream, token_name=options.token_name)
-        announce(options, url)
-
-    def autosave(self, path: Path) -> None:
-        from ehss_rt.console.paramsets import dumps, live_config
-
-        target = path.with_name(path.stem + ".params.toml")
-        try:
-            target.write_text(dumps(live_config(self.config(), self.values()),
-                                    f"ehss-rt: the live parameter set at the end of {path.name}"
-                                    f"\nrun it again with: ehss-rt run {target.name}"))
-            log.info("console.autosave", path=str(target))
-        except OSError as exc:
-            log.warning("console.autosave_failed", path=str(target), error=str(exc))
-
-    def stop(self) -> None:
-        if self.process is not None:
-            self.process.stop()
-            self.process = None
-        self.mailbox.close()
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
