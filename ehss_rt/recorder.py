@@ -56,6 +56,7 @@ import dataclasses
 import enum
 import json
 import logging
+import math
 import os
 import secrets
 import select
@@ -183,6 +184,13 @@ def events_path(path: str | Path) -> Path:
     """The recording's event stream: ``<recording>.events``, one JSON object per line."""
     path = Path(path)
     return path.with_name(path.name + ".events")
+
+
+def dumps_event(event: dict[str, Any]) -> bytes:
+    """One event as a JSON line (non-finite numbers as null: the file stays strict JSON)."""
+    clean = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+             for k, v in event.items()}
+    return (json.dumps(clean, separators=(",", ":")) + "\n").encode("utf-8")
 
 
 def read_events(path: str | Path) -> list[dict[str, Any]]:
@@ -329,8 +337,6 @@ class Recorder:
         :func:`events_path`. Never blocks: the line goes down the writer's stdin pipe,
         set non-blocking; if the pipe is full, it waits in memory for the next call or
         ``close()``. For rare events only (a live change): it formats JSON in the caller."""
-        from ehss_rt.console.mailbox import dumps_event
-
         self._events_pending.append(dumps_event(event))
         self._flush_events()
 

@@ -32,7 +32,6 @@ safe. Hand-over order relies on x86-64 store ordering, as the recorder's ring do
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import secrets
@@ -266,10 +265,3 @@ class MailboxClient:
         if buf is not None:
             buf.release()
         self.shm.close()
-
-
-def dumps_event(event: dict[str, Any]) -> bytes:
-    """One event as a JSON line (non-finite numbers as null: the file stays strict JSON)."""
-    clean = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
-             for k, v in event.items()}
-    return (json.dumps(clean, separators=(",", ":")) + "\n").encode("utf-8")

@@ -463,11 +463,13 @@ class Console:
 
     async def _send(self, ws: web.WebSocketResponse, info: dict[str, Any]) -> None:
         q: asyncio.Queue[str] = info["queue"]
+        told = 0
         with contextlib.suppress(ConnectionError, asyncio.CancelledError):
             while True:
                 text = await q.get()
-                if info["dropped"]:
-                    text = text[:-1] + f',"dropped_msgs":{info["dropped"]}}}'
+                if info["dropped"] != told:  # this viewer fell behind: say how far
+                    told = info["dropped"]
+                    await ws.send_str(json.dumps({"type": "dropped", "updates": told}))
                 await ws.send_str(text)
 
     def app(self) -> web.Application:

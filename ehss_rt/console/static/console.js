@@ -163,13 +163,13 @@ function connect() {
       health(m.health);
       return;
     }
+    if (m.type === "dropped") { ehss.droppedMsgs = m.updates; return; }
     if (m.type !== "data") return;
     ehss.messages++;
     for (let i = 0; i < m.t.length; i++) {
       ehss.t.push(m.t[i]); ehss.cycle.push(m.cycle[i]);
       for (const ch in m.mn) { ehss.mn[ch].push(m.mn[ch][i]); ehss.mx[ch].push(m.mx[ch][i]); }
     }
-    if (m.dropped_msgs) ehss.droppedMsgs = m.dropped_msgs;
     const h = m.health;
     ehss.lastCycle = h.cycle; ehss.lastT = h.t_s;
     if (h.t0_epoch_ms) {  // real clock: the newest row's age when it reaches the page
