@@ -53,6 +53,16 @@ def test_page_charts_tune_refuse(live_run, browser):
     # the chart's x is the loop's t_s (= cycle / rate), not arrival time
     assert abs(x2 - c2 / 200.0) < 1.0
 
+    # pause freezes the view while data keeps coming; resume catches up
+    browser.find_element(By.ID, "pause").click()
+    frozen = browser.execute_script("return ehss.charts.position.data[0].at(-1)")
+    time.sleep(0.8)
+    still, newest = browser.execute_script(
+        "return [ehss.charts.position.data[0].at(-1), ehss.lastT]")
+    assert still == frozen and newest > frozen
+    browser.find_element(By.ID, "pause").click()
+    _wait(browser, f"return ehss.charts.position.data[0].at(-1) > {frozen}", 10, "resume")
+
     # a gain from the page, applied at the acknowledged cycle
     browser.find_element(By.ID, "token").send_keys(SECRET)
     text = _apply(browser, By, "controller.sta.k1", "4.2")
@@ -66,6 +76,12 @@ def test_page_charts_tune_refuse(live_run, browser):
     # out of range: refused with its message, nothing applied
     text = _apply(browser, By, "controller.sta.k1", "500")
     assert "refused (400)" in text and "out of range" in text and "<= 100" in text, text
+
+    # a forced capture from the page, saved as a file the page names
+    browser.find_element(By.ID, "cap-force").click()
+    saved = _wait(browser, "const t = document.getElementById('cap-status').textContent;"
+                  "return t.includes('saved:') ? t : null;", 30, "the capture's file")
+    assert ".capture-1.ehrec" in saved
 
     # without the token: refused
     browser.find_element(By.ID, "token").clear()
