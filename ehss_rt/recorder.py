@@ -375,6 +375,8 @@ class Recorder:
         self._data_offset = len(head_bytes)
         with open(self.path, "wb" if self.overwrite else "xb") as f:
             f.write(head_bytes)
+        with contextlib.suppress(FileNotFoundError):  # a new recording: a new event stream
+            events_path(self.path).unlink()
         try:
             self._start_writer()
         except BaseException:

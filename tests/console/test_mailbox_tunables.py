@@ -252,3 +252,17 @@ def test_every_gain_tunable_reaches_the_law(kind):
         b.set(new, 0.0)
         assert b.get() == pytest.approx(new), b.name
     law.step(0.1, 0.05)  # still steps
+
+
+def test_a_recording_written_again_starts_a_new_event_stream(tmp_path):
+    from ehss_rt.recorder import Recorder, events_path, read_events
+
+    path = tmp_path / "r.ehrec"
+    for run in range(2):
+        rec = Recorder(path, ["t_s", "cycle"], {}, rate_hz=100.0, overwrite=True).open()
+        rec.append(0.0, 0.0)
+        rec.event({"kind": "param", "cycle": 0, "t_s": 0.0, "name": "x", "old": run,
+                   "new": run + 1, "who": "test"})
+        assert rec.close() == 1
+        assert [e["old"] for e in read_events(path)] == [run]
+    assert events_path(path).name == "r.ehrec.events"

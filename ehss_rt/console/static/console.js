@@ -58,7 +58,8 @@ function makeChart(g) {
       ([ch, label, color, dash]) => ({ label, stroke: color, width: 1.25, dash,
         value: (u, v) => fmt(v), spanGaps: false }))),
     axes: [{ size: 36, label: "t [s] (loop time)", labelSize: 14, labelFont: "11px system-ui" },
-      { size: 62, values: (u, ticks) => ticks.map((v) => v == null ? "" : fmt(v, 3)),
+      { size: (u, values) => Math.max(48, 22 + 8 * Math.max(0, ...(values || []).map((v) => String(v).length))),
+        values: (u, ticks) => g.log ? ticks.map((v) => v == null ? "" : fmt(v, 3)) : tickLabels(ticks),
         splits: g.log ? (u, ai, lo, hi) => [1, 10, 100, 1e3, 1e4, 1e5, 1e6].filter(
           (v) => v >= lo && v <= hi) : undefined }],
     plugins: [markers()],
@@ -67,6 +68,17 @@ function makeChart(g) {
   };
   const data = [[]].concat(g.series.map(() => []));
   ehss.charts[g.id] = new uPlot(opts, data, box);
+}
+
+// Enough decimals to tell neighbouring ticks apart (a settled position moves by micrometres).
+function tickLabels(ticks) {
+  const vals = ticks.filter((v) => v != null);
+  if (vals.length < 2) return ticks.map((v) => v == null ? "" : fmt(v, 3));
+  const step = Math.abs(vals[1] - vals[0]) || 1;
+  const big = Math.max(...vals.map(Math.abs));
+  if (big < 1e-3 || big >= 1e5) return ticks.map((v) => v == null ? "" : fmt(v, 2));
+  const dec = Math.max(0, Math.min(9, Math.ceil(-Math.log10(step) - 1e-9)));
+  return ticks.map((v) => v == null ? "" : v.toFixed(dec));
 }
 
 // A dotted line at every live change (green) and trip (red) from the audit trail.
