@@ -122,3 +122,16 @@ def test_a_module_that_refuses_only_matters_once_the_valve_was_live(cli, tmp_pat
     assert result.trip is not None and result.trip["kind"] == "valve_fault"
     assert result.trip["valve_safe_confirmed"] is False and not result.valve_safe_confirmed
     assert result.valve_safe_reason is not None and "refuses" in result.valve_safe_reason
+
+
+def test_wire_faults_are_matrix_rows_on_their_own_path_only():
+    from ehss_rt.faults import EXPECTED_TRIP, PATH_KINDS, matrix_cases
+
+    assert ("serial", "serial_backlog") in matrix_cases(["serial"])
+    assert ("serial", "late_poll_reply") in matrix_cases(["serial"])
+    assert ("can", "can_error_frame") in matrix_cases(["can"])
+    for path in ("sim", "modbus-tcp"):
+        assert not {k for _, k in matrix_cases([path])} & set(PATH_KINDS)
+    assert set(PATH_KINDS) <= set(EXPECTED_TRIP)
+    with pytest.raises(Exception, match="unknown kind"):  # not a --fault kind
+        parse_faults(["serial_backlog@1"])
