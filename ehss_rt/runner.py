@@ -155,11 +155,12 @@ def _guarded_drivers(*objs: Any) -> list[Any]:
 
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
         work_injector: Any = None, wrap_drivers: Any = None,
-        controller: Any = None, stop_baseline: int = 0) -> RunResult:
+        controller: Any = None, stop_baseline: int = 0, console: Any = None) -> RunResult:
     """Run one configured experiment. ``wrap_drivers(sensor, valve) -> (sensor, valve)`` lets
     fault injection sit between the loop and the drivers; ``controller`` replaces the
     configured law (identification runs an open-loop profile). Operator stops counted
-    before ``stop_baseline`` belong to an earlier run in this process (the fault matrix)."""
+    before ``stop_baseline`` belong to an earlier run in this process (the fault matrix).
+    ``console`` (:class:`ehss_rt.console.ConsoleOptions`) starts the live console beside it."""
     from ehss_rt.control import make_controller
 
     loop_cfg = cfg["loop"]
@@ -219,6 +220,15 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                 overrun_max_total=loop_cfg["overrun_max_total"], work_injector=work_injector,
                 stop=STOP, stop_baseline=stop_baseline)
 
+    if console is not None and path is None:
+        raise ConfigError("--console/--stream need the recording (record.enabled = true): "
+                          "the console watches the loop through it")
+    live = None
+    if console is not None:
+        from ehss_rt.console.live import LiveTuning
+
+        live = LiveTuning(cfg, controller_cfg, controller, reference, supervisor, loop)
+
     header: dict[str, Any] = {
         "config": public(cfg), "versions": package_versions(), "dry_run": dry_run,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
@@ -260,6 +270,13 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             recorder = NullRecorder()
         recorder.open()
         loop.recorder = recorder
+        if live is not None:
+            stack.callback(live.stop)
+            try:
+                live.start(console, path, dry_run)  # type: ignore[arg-type]
+            except BaseException:
+                recorder.close()  # nothing ran: the recording is only its header
+                raise
         try:
             stats = loop.run()
         finally:
@@ -267,6 +284,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                 supervisor.make_valve_safe()
             finally:  # nothing recorded is lost, whatever safe() did
                 rows = recorder.close()
+                if live is not None:
+                    live.autosave(path)  # type: ignore[arg-type]
     sup = supervisor
     if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
         # The safe() that close() made, after the supervisor's last one.

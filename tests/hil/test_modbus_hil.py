@@ -30,7 +30,8 @@ def _summary(proc: subprocess.CompletedProcess[str]) -> dict[str, Any]:
     return json.loads(lines[-1])
 
 
-@pytest.mark.parametrize("mode", ["tcp", "rtu"])
+# tcp-fc23: one FC 23 request per cycle, at 1 kHz (config/hil-modbus-tcp-fc23.toml)
+@pytest.mark.parametrize("mode", ["tcp", "rtu", "tcp-fc23"])
 def test_closed_loop_follows_the_bench(mode: str, tmp_path: Path) -> None:
     config = CONFIG / f"hil-modbus-{mode}.toml"
     # (the files as written: the test compares scenarios, the CLI does the validating)
@@ -38,7 +39,9 @@ def test_closed_loop_follows_the_bench(mode: str, tmp_path: Path) -> None:
     bench = tomllib.loads((CONFIG / "bench-sim.toml").read_text())
     for section in ("plant", "disturbance", "reference", "controller"):
         assert cfg[section] == bench[section], section  # the bench's scenario, rate aside
-    _, rx = follows_the_bench(config.name, tmp_path)  # its 10 s within 2 mm of the bench's
+    summary, rx = follows_the_bench(config.name, tmp_path)  # 10 s within 2 mm of the bench's
+    # the path sustains the config's rate: at most 10 % of the periods skipped
+    assert summary["cycles"] > 0.9 * summary["cycles_planned"], summary["cycles"]
 
     rows = read_received(rx)
     # One LSB of the AO's 16-bit register over +-10 V, 1 % for the float formatting.
