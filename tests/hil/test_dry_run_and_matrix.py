@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from received_csv import read_received
 
-from ehss_rt.faults import KINDS, run_case
+from ehss_rt.faults import EXPECTED_EXIT, EXPECTED_EXIT_BY_SERVER, KINDS, run_case
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"
 
@@ -71,8 +71,10 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
         assert r["pass"], (case, r)  # the matrix's own verdict; then each part of it here
         assert r["trip"] in r["expected_trip"].split("|"), (case, r)
         # The README: exit 8 when the valve was not confirmed safe (its module refused the
-        # centring or the disable, or the link is gone), outranking the trip's own 3..7.
-        not_confirmed = r["fault"] in ("safe_refused", "disconnect")
+        # centring or the disable, or the link is gone, or answers late or wrongly),
+        # outranking the trip's own 3..7. Which faults do that is the matrix's spec.
+        not_confirmed = r["fault"] in EXPECTED_EXIT or (
+            r["injected_by"] == "server" and r["fault"] in EXPECTED_EXIT_BY_SERVER)
         assert r["valve_safe_confirmed"] is not not_confirmed, (case, r)
         assert r["exit_code"] == (8 if not_confirmed else EXIT_CODES[r["trip"]]), (case, r)
         assert r["recording_intact"], case  # nothing recorded is lost
