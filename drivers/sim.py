@@ -5,6 +5,12 @@ between held (zero-order hold, as a DAC holds it). On the virtual clock "now" is
 period later; on the real clock it is the measured elapsed time. The configured input-channel
 disturbance (the paper's 0.1 sin(4 pi t) V) is added to whatever the valve receives while it
 is enabled; disabled, the amplifier is off and the spool springs centre.
+
+The position it reports can be made worse than the model's, as a real transmitter is
+(``[sensor]`` options, all off by default): ``delay_cycles`` samples of extra transport
+delay, Gaussian noise of ``noise_m`` standard deviation (a fixed, seeded stream, so a run is
+repeatable), then quantisation to ``quantum_m``. The noise is drawn before the run, so the
+read stays plain float arithmetic.
 """
 
 from __future__ import annotations
@@ -14,8 +20,28 @@ import time
 from typing import Any, ClassVar
 
 from ehss_rt.drivers.base import OK, Driver, PositionSample
+from ehss_rt.schema import Key
 
 from ehss_rt.plant import make_plant
+
+MAX_DELAY_CYCLES = 100
+
+
+def noise_stream(noise_m: float, seed: int, n: int) -> list[float]:
+    """The sensor noise of reads 0..n-1: noise_m * N(0, 1) from numpy's PCG64 with ``seed``
+    (the batch engine of ``ehss-rt sweep`` draws the same stream)."""
+    import numpy as np
+
+    if noise_m <= 0.0:
+        return [0.0]
+    return (np.random.default_rng(seed).standard_normal(n) * noise_m).tolist()
+
+
+def quantise(x: float, quantum_m: float) -> float:
+    """Round to the nearest multiple of quantum_m (halves up); quantum_m 0 = off."""
+    if quantum_m <= 0.0:
+        return x
+    return math.floor(x / quantum_m + 0.5) * quantum_m
 
 
 class PlantSimulator:
@@ -48,7 +74,15 @@ class PlantSimulator:
 
 
 class SimPlant(Driver):
-    OPTIONS: ClassVar[dict[str, Any]] = {}
+    OPTIONS: ClassVar[dict[str, Any]] = {
+        "noise_m": Key(float, 0.0, "sensor noise, standard deviation (0 = none)", "m", min=0.0,
+                       max=0.01),
+        "noise_seed": Key(int, 0, "seed of the noise stream", min=0),
+        "quantum_m": Key(float, 0.0, "sensor quantisation step (0 = none)", "m", min=0.0,
+                         max=0.01),
+        "delay_cycles": Key(int, 0, "extra transport delay of the measurement", "cycles",
+                            min=0, max=MAX_DELAY_CYCLES),
+    }
 
     def __init__(self, options: dict[str, Any], cfg: dict[str, Any]) -> None:
         self.sim = PlantSimulator(cfg)
@@ -58,6 +92,16 @@ class SimPlant(Driver):
         self.fault: str | None = None
         self._last_ns = 0
         self._opened = False
+        sensor = cfg.get("sensor", {})  # the valve role gets its own section as options
+        self.noise_m = float(sensor.get("noise_m", 0.0))
+        self.noise_seed = int(sensor.get("noise_seed", 0))
+        self.quantum_m = float(sensor.get("quantum_m", 0.0))
+        self.delay_cycles = int(sensor.get("delay_cycles", 0))
+        n_reads = round(cfg["loop"]["duration_s"] * cfg["loop"]["rate_hz"]) + 1
+        self._noise = noise_stream(self.noise_m, self.noise_seed, n_reads)
+        self._reads = 0
+        # The last delay_cycles true (position, velocity) pairs, oldest first.
+        self._history: list[tuple[float, float]] = []
 
     def open(self) -> None:
         if self._opened:  # one object, two roles: opened once by each
@@ -65,6 +109,9 @@ class SimPlant(Driver):
         self._opened = True
         self.sim.reset()
         self._last_ns = 0
+        self._reads = 0
+        plant = self.sim.plant
+        self._history = [(plant.position_m, plant.velocity_mps)] * self.delay_cycles
 
     def close(self) -> None:
         self.safe()
@@ -78,8 +125,17 @@ class SimPlant(Driver):
         sample = self.sample
         # On the virtual clock the sample is stamped with simulated time, like the loop's.
         stamp_ns = round(self.sim.t_s * 1e9) if self.virtual else now_ns
-        sample.set(self.sim.plant.position_m, stamp_ns, OK, "")
-        sample.velocity_mps = self.sim.plant.velocity_mps
+        plant = self.sim.plant
+        position, velocity = plant.position_m, plant.velocity_mps
+        if self.delay_cycles:
+            history = self._history
+            history.append((position, velocity))
+            position, velocity = history.pop(0)
+        noise = self._noise
+        position = quantise(position + noise[self._reads % len(noise)], self.quantum_m)
+        self._reads += 1
+        sample.set(position, stamp_ns, OK, "")
+        sample.velocity_mps = velocity
         return sample
 
     def write(self, volts: float) -> bool:

@@ -59,6 +59,15 @@ PLANT = {
     "tau_s": _pos("amplifier current-loop lag", 0.01, "s", max=1.0),
     "coefficients": Key(str, "mid", "interval model a_i: mid | random | corner:xxxxxx"),
     "seed": Key(int, 0, "seed for coefficients = random"),
+    # One point of a sweep, or a what-if: replace entries of the parameter file, or
+    # interval-model coefficients, without writing a new file.
+    "params": {name: Key(float, None, "override of the parameter file's value", optional=True,
+                         min=0.0, min_exclusive=True)
+               for name in ("N", "R1", "R2", "R", "i_rated", "m_s", "b", "k", "x_s_max", "bore",
+                            "rod", "stroke", "m_l", "b_l", "p_s", "beta", "c_d", "rho", "omega",
+                            "v_i", "v_f", "v_p1", "v_p2", "i_fs", "tau")},
+    "a": {f"a{k}": Key(float, None, "interval-model coefficient (replaces the box's pick)",
+                       optional=True) for k in range(1, 11)},
 }
 
 DISTURBANCE = {

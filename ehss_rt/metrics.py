@@ -91,3 +91,52 @@ def compute_metrics(
         "e_l1_int": float(np.sum(abs_e) * dt_s),
         "u_total_variation": float(np.sum(du)),
     }
+
+
+class MetricsTrace:
+    """Recording off: the few columns the metrics need, kept in memory (no file).
+
+    Rows go into lists of floats allocated before the run (``n_rows``), so the cycle only
+    stores references; rows beyond ``n_rows`` are dropped. It has the recorder API the loop
+    and the runner use (``open``, ``appender``, ``close``), and reports no rows recorded.
+    """
+
+    NAMES = ("t_s", "reference_m", "position_m", "error_m", "u_out_v", "state")
+
+    def __init__(self, n_rows: int) -> None:
+        self.n_rows = n_rows
+        self.cols: dict[str, list[float]] = {name: [0.0] * n_rows for name in self.NAMES}
+        self.rows = 0
+
+    def open(self) -> MetricsTrace:
+        return self
+
+    def appender(self) -> Any:
+        t, r, x, e, u, st = (self.cols[name] for name in self.NAMES)
+        n_rows = self.n_rows
+
+        # Every column of ehss_rt.loop.COLUMNS by position, so a call allocates nothing.
+        def append(t_s: float, cycle: int, reference_m: float, position_m: float,
+                   error_m: float, u_cmd_v: float, u_out_v: float, u_applied_v: float,
+                   s: float, velocity_est_mps: float, rho_hat: float, read_us: float,
+                   control_us: float, safety_us: float, write_us: float, record_us: float,
+                   tet_us: float, wake_latency_us: float, sample_age_us: float,
+                   sensor_status: int, state: int, flags: int, overruns: int,
+                   skipped: int) -> None:
+            i = self.rows
+            if i < n_rows:
+                t[i] = t_s
+                r[i] = reference_m
+                x[i] = position_m
+                e[i] = error_m
+                u[i] = u_out_v
+                st[i] = state
+                self.rows = i + 1
+
+        return append
+
+    def close(self) -> int:
+        return 0
+
+    def columns(self) -> dict[str, np.ndarray]:
+        return {name: np.asarray(col[: self.rows], dtype=float) for name, col in self.cols.items()}

@@ -18,10 +18,14 @@ def _columns(header: dict[str, Any], data: np.ndarray) -> dict[str, np.ndarray]:
 
 def control_metrics(path: str | Path) -> dict[str, Any]:
     """The paper's figures over the cycles the valve was live (enabled, taking commands)."""
+    header, data = read_recording(path)
+    return metrics_from_columns(_columns(header, data), float(header.get("rate_hz", 1000.0)))
+
+
+def metrics_from_columns(cols: dict[str, np.ndarray], rate_hz: float) -> dict[str, Any]:
+    """control_metrics() on the columns themselves (a recording, or a run kept in memory)."""
     from ehss_rt.metrics import compute_metrics
 
-    header, data = read_recording(path)
-    cols = _columns(header, data)
     # Live: the valve took commands. The enable cycle itself still has no reference.
     live = ((cols["state"] == RUNNING) | (cols["state"] == STOPPING)) & np.isfinite(
         cols["reference_m"])
@@ -30,7 +34,7 @@ def control_metrics(path: str | Path) -> dict[str, Any]:
         return out
     t = cols["t_s"][live]
     t = t - t[0]
-    dt = 1.0 / float(header.get("rate_hz", 1000.0))
+    dt = 1.0 / rate_hz
     metrics = compute_metrics(t, cols["reference_m"][live], cols["position_m"][live],
                               cols["u_out_v"][live], dt,
                               step_from_m=float(cols["position_m"][live][0]),

@@ -45,6 +45,7 @@ class RunResult:
     header: dict[str, Any] = field(default_factory=dict)
     dry_run: bool = False
     stopped_by_operator: bool = False
+    metrics: dict[str, Any] | None = None  # recording off: from the run kept in memory
 
 
 def package_versions() -> dict[str, str]:
@@ -121,7 +122,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         path = Path(record_path or cfg["record"]["path"] or default_recording_path(cfg))
         path.parent.mkdir(parents=True, exist_ok=True)
     else:
-        from ehss_rt.recorder import NullRecorder
+        from ehss_rt.metrics import MetricsTrace
 
     loop = Loop(clock=clock, sensor=sensor, valve=valve, controller=controller,
                 reference=reference, supervisor=supervisor, recorder=None,
@@ -166,8 +167,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         if path is not None:
             recorder = Recorder(path, COLUMNS, header, rate_hz=loop_cfg["rate_hz"],
                                 overwrite=True)
-        else:
-            recorder = NullRecorder()
+        else:  # no file, but the metrics still need the run
+            recorder = MetricsTrace(loop.n_cycles)
         recorder.open()
         loop.recorder = recorder
         try:
@@ -181,6 +182,11 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     if sup.trip is not None and not dry_run:
         log.warning("trip", kind=sup.trip.kind, detail=sup.trip.detail, cycle=sup.trip.cycle,
                     t_s=sup.trip.t_s, **sup.trip.values)
+    metrics = None
+    if path is None:
+        from ehss_rt.report import metrics_from_columns
+
+        metrics = metrics_from_columns(recorder.columns(), loop_cfg["rate_hz"])
     log.info("run.end", cycles=stats.cycles, skipped=stats.skipped, overruns=stats.overruns,
              rows_recorded=rows, wall_s=round(stats.wall_s, 3))
     return RunResult(
@@ -189,7 +195,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                     for k, t in sup.would_trip.items()],
         rt_status=rt_status.as_dict(), recording=str(path) if path else None,
         cycles_expected=loop.cycles_expected, rows_recorded=rows, header=header,
-        dry_run=dry_run, stopped_by_operator=STOP.count > stop_baseline)
+        dry_run=dry_run, stopped_by_operator=STOP.count > stop_baseline, metrics=metrics)
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
@@ -227,6 +233,8 @@ def summarise(result: RunResult, cfg: dict[str, Any], plot: str | None) -> dict[
     out: dict[str, Any] = {}
     if result.recording:
         out.update(control_metrics(result.recording))
+    elif result.metrics is not None:
+        out.update(result.metrics)
     out.update(timing_summary(stats))
     out.update({
         "cycles": stats.cycles, "cycles_expected": result.cycles_expected,

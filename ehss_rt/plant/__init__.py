@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ehss_rt.plant.full import FRONT_ENDS, FullPlant
-from ehss_rt.plant.interval import IntervalPlant
+from ehss_rt.plant.interval import COEFFICIENT_NAMES, IntervalPlant
 from ehss_rt.plant.params import (
     LAND_REL_TOL,
     PAPER_INTERVALS,
@@ -15,6 +15,7 @@ from ehss_rt.plant.params import (
     coefficient_intervals,
     compare_intervals,
     load_params,
+    params_from_mapping,
 )
 from ehss_rt.resources import config_path
 
@@ -29,6 +30,7 @@ __all__ = [
     "format_model_report",
     "load_params",
     "make_plant",
+    "override_params",
     "model_report",
     "resolve_plant_config",
 ]
@@ -48,6 +50,10 @@ PLANT_DEFAULTS: dict[str, Any] = {
     "tau_s": None,
     "coefficients": "mid",
     "seed": 0,
+    # Per-run overrides (a sweep point, `--set plant.params.beta=...`): entries of the
+    # parameter file by name, and interval-model coefficients a1..a10 (None = unchanged).
+    "params": {},
+    "a": {},
 }
 
 
@@ -78,6 +84,8 @@ def resolve_plant_config(
             f"[plant] front_end must be one of {FRONT_ENDS}, got {merged['front_end']!r}"
         )
     params = load_params(str(merged["parameters"]), base_dir)
+    params = override_params(params, merged["params"] or {})
+    merged["a"] = _coefficient_overrides(merged["a"] or {})
     if merged["i_fs_a"] is None:
         merged["i_fs_a"] = params.i_fs
     if merged["tau_s"] is None:
@@ -113,8 +121,29 @@ def make_plant(
         "tau_s": cfg["tau_s"],
     }
     if cfg["model"] == "interval":
-        return IntervalPlant(params, coefficients=cfg["coefficients"], seed=cfg["seed"], **common)
+        return IntervalPlant(params, coefficients=cfg["coefficients"], seed=cfg["seed"],
+                             overrides=cfg["a"], **common)
     return FullPlant(params, **common)
+
+
+def override_params(params: PlantParams, given: dict[str, Any]) -> PlantParams:
+    """The parameter file's values with some replaced (None = keep); checked like the file."""
+    changes = {k: v for k, v in given.items() if v is not None}
+    if not changes:
+        return params
+    return params_from_mapping({**params.as_dict(), **changes}, source="[plant.params]")
+
+
+def _coefficient_overrides(given: dict[str, Any]) -> dict[str, float]:
+    out = {}
+    for name, v in given.items():
+        if name not in COEFFICIENT_NAMES:
+            raise ValueError(f"[plant.a]: unknown coefficient '{name}' (known: a1..a10)")
+        if v is not None:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"[plant.a] {name} must be a number, got {v!r}")
+            out[name] = float(v)
+    return out
 
 
 def model_report(

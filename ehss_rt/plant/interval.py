@@ -29,11 +29,12 @@ import random
 from ehss_rt.plant.full import AMP_INPUT_LIMIT_V, FRONT_ENDS
 from ehss_rt.plant.params import PAPER_INTERVALS, PlantParams
 
-__all__ = ["IntervalPlant", "UNCERTAIN", "select_coefficients"]
+__all__ = ["COEFFICIENT_NAMES", "IntervalPlant", "UNCERTAIN", "select_coefficients"]
 
 # Order of the letters in "corner:xxxxxx".
 UNCERTAIN: tuple[str, ...] = ("a1", "a2", "a3", "a4", "a7", "a8")
 _ALL: tuple[str, ...] = tuple(f"a{k}" for k in range(1, 11))
+COEFFICIENT_NAMES = _ALL
 
 
 def select_coefficients(
@@ -108,6 +109,7 @@ class IntervalPlant:
         seed: int | None = 0,
         box: dict[str, tuple[float, float]] | None = None,
         nominal_dt_s: float = 1e-3,
+        overrides: dict[str, float] | None = None,
     ) -> None:
         if front_end not in FRONT_ENDS:
             raise ValueError(f"front_end must be one of {FRONT_ENDS}, got {front_end!r}")
@@ -136,6 +138,8 @@ class IntervalPlant:
         self.coefficients = select_coefficients(
             PAPER_INTERVALS if box is None else box, coefficients, seed
         )
+        # Explicit values (one point of a sweep) take the place of the selection's.
+        self.coefficients.update(overrides or {})
         self._amp = front_end == "amplifier"
         self._inv_h_max = substeps / self.nominal_dt_s
         a = self.coefficients
