@@ -20,9 +20,9 @@ import time
 from typing import Any, ClassVar
 
 from ehss_rt.drivers.base import OK, Driver, PositionSample
-from ehss_rt.schema import Key
 
 from ehss_rt.plant import make_plant
+from ehss_rt.schema import Key
 
 MAX_DELAY_CYCLES = 100
 

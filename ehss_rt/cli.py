@@ -1,4 +1,4 @@
-"""``ehss-rt``: run, dry-run, report, latency, model, plant-server, faults."""
+"""``ehss-rt``: run, dry-run, report, latency, model, plant-server, faults, sweep, tune."""
 
 from __future__ import annotations
 
@@ -84,6 +84,28 @@ def build_parser() -> argparse.ArgumentParser:
     idn.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     idn.add_argument("--record", metavar="PATH")
     idn.add_argument("--json", action="store_true")
+    for name, text in (("sweep", "run a spec's box of points (plants, sensors, disturbances, "
+                                 "controllers) and summarise them"),
+                       ("tune", "find gains for the worst point of a spec's box")):
+        sw = sub.add_parser(name, help=text)
+        sw.add_argument("spec", help="sweep spec (TOML)")
+        sw.add_argument("--samples", type=int, metavar="N", help="resize an lhs spec")
+        sw.add_argument("--engine", choices=("local", "dask"), default="local")
+        sw.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                        help="dask scheduler (default: a LocalCluster on this machine)")
+        sw.add_argument("--workers", type=int, metavar="N", help="processes (default: all "
+                        "cores)")
+        sw.add_argument("--batch-size", type=int, metavar="N", help="points per batch")
+        sw.add_argument("--out", metavar="DIR", help=f"output directory (default: {name}s/"
+                        "<time>-<spec>)")
+        sw.add_argument("--no-plots", action="store_true")
+        sw.add_argument("--no-progress", action="store_true", help="no progress bar")
+        sw.add_argument("--json", action="store_true", help="one JSON object on stdout")
+        if name == "tune":
+            sw.add_argument("--maxiter", type=int, metavar="N", help="generations")
+            sw.add_argument("--popsize", type=int, metavar="N", help="population factor")
+            sw.add_argument("--holdout", type=int, metavar="N",
+                            help="held-out points for the before/after report")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
     flt.add_argument("--paths", default="sim,modbus-tcp,serial,can",
@@ -253,6 +275,54 @@ def cmd_identify(args: argparse.Namespace) -> int:
     return int(out["trip"]["exit_code"]) if out["trip"] else 0
 
 
+def _sweep_common(args: argparse.Namespace) -> None:
+    for flag in ("samples", "workers", "batch_size"):
+        value = getattr(args, flag)
+        if value is not None and value < 1:
+            raise ConfigError(f"--{flag.replace('_', '-')} {value}: must be >= 1")
+    if args.scheduler and args.engine != "dask":
+        raise ConfigError("--scheduler needs --engine dask")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    _sweep_common(args)
+    from ehss_rt.sweep import load_spec, run_sweep
+    from ehss_rt.sweep.results import format_summary
+
+    spec = load_spec(args.spec, args.samples)
+    out = run_sweep(spec, engine=args.engine, workers=args.workers, batch_size=args.batch_size,
+                    scheduler=args.scheduler, out_dir=Path(args.out) if args.out else None,
+                    progress=False if args.no_progress else None, plots=not args.no_plots)
+    if args.json:
+        _print_json(out)
+    else:
+        print(f"ehss-rt sweep: {spec.path.name}: {out['points']} points "
+              f"({out['duration_s']:g} s each) in {out['wall_s']:.1f} s on {out['workers']} "
+              f"{out['engine']} workers")
+        print(format_summary(out["summary"]))
+        for f in out["failed_batches"]:
+            print(f"  batch {f['batch']} failed ({len(f['rows'])} points): {f['error']}")
+        print(f"  results: {out['out_dir']}")
+    return 1 if out["failed_batches"] else 0
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    _sweep_common(args)
+    from ehss_rt.sweep import load_spec
+    from ehss_rt.sweep.tune import format_tune, tune
+
+    spec = load_spec(args.spec, args.samples)
+    out = tune(spec, engine=args.engine, workers=args.workers, scheduler=args.scheduler,
+               out_dir=Path(args.out) if args.out else None, maxiter=args.maxiter,
+               popsize=args.popsize, holdout=args.holdout,
+               progress=False if args.no_progress else None, plots=not args.no_plots)
+    if args.json:
+        _print_json(out)
+    else:
+        print(format_tune(out))
+    return 0
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
     import os
 
@@ -296,6 +366,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_faults(args)
         if args.command == "identify":
             return cmd_identify(args)
+        if args.command == "sweep":
+            return cmd_sweep(args)
+        if args.command == "tune":
+            return cmd_tune(args)
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -46,6 +46,7 @@ class RunResult:
     dry_run: bool = False
     stopped_by_operator: bool = False
     metrics: dict[str, Any] | None = None  # recording off: from the run kept in memory
+    trace: dict[str, Any] | None = None  # recording off: the columns the metrics came from
 
 
 def package_versions() -> dict[str, str]:
@@ -182,11 +183,12 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     if sup.trip is not None and not dry_run:
         log.warning("trip", kind=sup.trip.kind, detail=sup.trip.detail, cycle=sup.trip.cycle,
                     t_s=sup.trip.t_s, **sup.trip.values)
-    metrics = None
+    metrics = trace = None
     if path is None:
         from ehss_rt.report import metrics_from_columns
 
-        metrics = metrics_from_columns(recorder.columns(), loop_cfg["rate_hz"])
+        trace = recorder.columns()
+        metrics = metrics_from_columns(trace, loop_cfg["rate_hz"])
     log.info("run.end", cycles=stats.cycles, skipped=stats.skipped, overruns=stats.overruns,
              rows_recorded=rows, wall_s=round(stats.wall_s, 3))
     return RunResult(
@@ -195,7 +197,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                     for k, t in sup.would_trip.items()],
         rt_status=rt_status.as_dict(), recording=str(path) if path else None,
         cycles_expected=loop.cycles_expected, rows_recorded=rows, header=header,
-        dry_run=dry_run, stopped_by_operator=STOP.count > stop_baseline, metrics=metrics)
+        dry_run=dry_run, stopped_by_operator=STOP.count > stop_baseline, metrics=metrics,
+        trace=trace)
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
