@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,23 @@ def default_out_dir(spec: Spec, what: str = "sweeps") -> Path:
         n += 1
         path = base.with_name(f"{base.name}-{n}")
     return path
+
+
+@contextmanager
+def engine_client(engine: str, scheduler: str | None, workers: int | None) -> Iterator[Any]:
+    """A dask client for the whole command (None for the local engine); closed at the end."""
+    if engine != "dask":
+        yield None
+        return
+    from ehss_rt.sweep.engine import connect_dask
+
+    client, cluster = connect_dask(scheduler, workers or os.cpu_count() or 1)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def run_points(spec: Spec, points: list[dict[str, Any]], engine: str = "local",
@@ -78,10 +97,12 @@ def run_sweep(spec: Spec, engine: str = "local", workers: int | None = None,
     """The whole sweep: run, table, summary, files, plots. Returns what --json prints."""
     from ehss_rt.sweep import results as res
 
-    out_dir = out_dir or default_out_dir(spec)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    points = spec.points()
-    run = run_points(spec, points, engine, workers, batch_size, scheduler, out_dir, progress)
+    with engine_client(engine, scheduler, workers) as client:  # exit 2 here if unreachable
+        out_dir = out_dir or default_out_dir(spec)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        points = spec.points()
+        run = run_points(spec, points, engine, workers, batch_size, scheduler, out_dir,
+                         progress, client=client)
     dim_keys = [d.key for d in spec.dims] or sorted({k for p in spec.plant_points for k in p})
     table = res.build_table(points, dim_keys, run.results)
     duration_s = spec.base_config()["loop"]["duration_s"] if "loop.duration_s" not in \

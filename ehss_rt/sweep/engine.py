@@ -18,8 +18,6 @@ import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -171,23 +169,19 @@ class ProgressBar:
 
 # ---- engines ------------------------------------------------------------------------
 
-_PROGRESS: Any = None  # shared array of per-batch fractions (local engine's workers)
-
-
-def _init_worker(shared: Any) -> None:
-    global _PROGRESS
-    _PROGRESS = shared
+def _child(batch: Batch, conn: Any, shared: Any) -> None:
+    """A worker process: one batch, its result (or its error) back through the pipe."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-
-def _run_batch_local(batch: Batch) -> dict[str, Any]:
-    shared = _PROGRESS
-
     def note(frac: float) -> None:
-        if shared is not None:
-            shared[batch.index] = frac
+        shared[batch.index] = frac
 
-    return run_batch(batch, note)
+    try:
+        conn.send(("ok", run_batch(batch, note)))
+    except BaseException as exc:  # reported to the parent, which decides
+        conn.send(("error", f"{exc.__class__.__name__}: {exc}"))
+    finally:
+        conn.close()
 
 
 def _save(out_dir: Path | None, result: dict[str, Any]) -> None:
@@ -210,56 +204,56 @@ def _collect(run: SweepRun, result: dict[str, Any]) -> None:
 
 def run_local(batches: list[Batch], workers: int, out_dir: Path | None,
               bar: ProgressBar | None = None) -> SweepRun:
-    """Batches over a pool of worker processes; a pool broken by a dying worker is
-    rebuilt and the batches it had not finished are run again (each at most ATTEMPTS)."""
+    """Each batch in its own worker process, ``workers`` at a time. A process that dies
+    without an answer lost its batch: it is run once more, then reported."""
     import multiprocessing as mp
+    from multiprocessing.connection import wait as mp_wait
 
     run = SweepRun(workers=workers, engine="local")
     t0 = time.monotonic()
     ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context()
     shared = ctx.Array("d", max(1, len(batches)), lock=False)
-    sizes = {b.index: len(b.points) for b in batches}
-    attempts = {b.index: 0 for b in batches}
-    pending = {b.index: b for b in batches}
+    queue = [(b, 1) for b in batches]
+    running: dict[Any, tuple[Batch, int, Any]] = {}  # sentinel -> (batch, attempt, conn)
     done_points = 0
-    while pending:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
-                                 initargs=(shared,)) as pool:
-            futures = {}
-            for b in pending.values():
-                attempts[b.index] += 1
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                b, attempt = queue.pop(0)
+                parent, child = ctx.Pipe(duplex=False)
                 shared[b.index] = 0.0
-                futures[pool.submit(_run_batch_local, b)] = b
-            broken = False
-            while futures:
-                finished, _ = wait(list(futures), timeout=0.25, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    b = futures.pop(fut)
-                    try:
-                        result = fut.result()
-                    except BrokenProcessPool:
-                        broken = True
-                        continue
-                    except Exception as exc:  # a bug or a bad point: report, keep going
-                        run.failed.append(BatchFailure(b.index, _rows(b), repr(exc)))
-                        pending.pop(b.index, None)
-                        continue
-                    _save(out_dir, result)
-                    _collect(run, result)
-                    pending.pop(b.index, None)
-                    done_points += sizes[b.index]
-                if bar is not None:
-                    partial = sum(shared[i] * sizes[i] for i in pending if i in sizes)
-                    bar.update(done_points + partial)
-                if broken:
-                    break
-        if broken:
-            for index in list(pending):
-                if attempts[index] >= ATTEMPTS:
-                    b = pending.pop(index)
-                    run.failed.append(BatchFailure(index, _rows(b), "worker lost twice"))
-                elif index not in run.retried:
-                    run.retried.append(index)
+                proc = ctx.Process(target=_child, args=(b, child, shared), daemon=True)
+                proc.start()
+                child.close()
+                running[proc.sentinel] = (b, attempt, parent, proc)
+            ready = mp_wait([r[2] for r in running.values()] + list(running), timeout=0.25)
+            for sentinel, (b, attempt, conn, proc) in list(running.items()):
+                if conn not in ready and sentinel not in ready:
+                    continue
+                try:
+                    status, payload = conn.recv()
+                except (EOFError, OSError):  # died without an answer: the worker was lost
+                    status, payload = "lost", f"worker lost (exit code {proc.exitcode})"
+                proc.join()
+                conn.close()
+                del running[sentinel]
+                if status == "ok":
+                    _save(out_dir, payload)
+                    _collect(run, payload)
+                    done_points += len(b.points)
+                elif status == "lost" and attempt < ATTEMPTS:
+                    run.retried.append(b.index)
+                    queue.append((b, attempt + 1))
+                else:
+                    run.failed.append(BatchFailure(b.index, _rows(b), payload))
+            if bar is not None:
+                partial = sum(shared[r[0].index] * len(r[0].points) for r in running.values())
+                bar.update(done_points + partial)
+    finally:
+        for _, _, conn, proc in running.values():  # interrupted: leave no worker behind
+            proc.terminate()
+            proc.join()
+            conn.close()
     run.wall_s = time.monotonic() - t0
     return run
 
