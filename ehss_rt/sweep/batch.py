@@ -329,6 +329,13 @@ class StaDoLaw:
         n = len(laws)
         self.rho_hat = np.zeros(n)
         self.u_prev = np.zeros(n)
+        # Where the loop reports the command the valve got (``u_applied_v``), that is the
+        # observer's known input; a law without it keeps its own limited command.
+        self.fed_applied = hasattr(laws[0], "u_applied_v")
+
+    def applied(self, u_out: np.ndarray) -> None:
+        if self.fed_applied:
+            self.u_prev = u_out
 
     def reset(self, mask: np.ndarray) -> None:
         self.sta.reset(mask)
@@ -641,6 +648,9 @@ def simulate(cfgs: Sequence[dict[str, Any]], trace: bool = False,
                 last_out = np.where(newly, 0.0, last_out)
             # -- write
             command = np.where(ok, u_out, command)
+            applied = getattr(law, "applied", None)
+            if applied is not None:
+                applied(u_out)  # what the valve got (0 V while not live)
             # -- the reference starts at enable, from the measured position
             if enable_now.any():
                 t_enable = np.where(enable_now, t_s, t_enable)

@@ -263,8 +263,9 @@ def load_spec(path: str | Path, samples: int | None = None) -> Spec:
                 controllers=_parse_controllers(path, raw.get("controllers")), dims=dims,
                 method=method, samples=n, seed=seed, levels=levels, listed=list(listed),
                 tune=tune)
-    if not spec.controllers:
-        spec.controllers = [ControllerChoice("base", "")]
+    if not spec.controllers:  # the base config's own law
+        kind = _probe(spec, spec.base_path(), fixed)["controller"]["kind"]
+        spec.controllers = [ControllerChoice(kind, kind)]
     _count_check(spec)
     _check_against_schema(spec)
     spec.plant_points = sample(spec)
@@ -310,7 +311,7 @@ def _check_against_schema(spec: Spec) -> None:
     base = spec.base_path()
     kinds = {c.kind for c in spec.controllers}
     for c in spec.controllers:
-        over = {**spec.fixed, **({"controller.kind": c.kind} if c.kind else {}), **c.set}
+        over = {**spec.fixed, "controller.kind": c.kind, **c.set}
         cfg = _probe(spec, base, over)
         check_supported(cfg)
         model = cfg["plant"]["model"]
@@ -327,7 +328,7 @@ def _check_against_schema(spec: Spec) -> None:
             check_supported(_probe(spec, base, {**over, **point}))
     for d in spec.dims:
         for prefix, laws in LAW_ONLY.items():
-            if d.key.startswith(prefix) and "" not in kinds and not kinds & set(laws):
+            if d.key.startswith(prefix) and not kinds & set(laws):
                 raise _fail(spec.path, f"dims.{d.key}: no controller of the spec uses it "
                             f"(only {', '.join(laws)})")
 

@@ -74,8 +74,8 @@ BAD = {
     "memory": ('[sampling]\nmethod = "grid"\nlevels = 1000\n[dims]\n"plant.a.a1" = [1.0, 2.0]\n'
                '"plant.a.a2" = [1.0, 2.0]\n"plant.a.a3" = [1.0, 2.0]\n', "exceed memory"),
     "no dims": ("[sampling]\nsamples = 3\n", "no dimensions"),
-    "unknown controller": ('controllers = ["lqr"]\n[dims]\n"disturbance.amplitude_v" = [0.0, 0.2]\n',
-                           "unknown kind 'lqr'"),
+    "unknown controller": ('controllers = ["lqr"]\n[dims]\n'
+                           '"disturbance.amplitude_v" = [0.0, 0.2]\n', "unknown kind 'lqr'"),
     "unused gain": ('controllers = ["pid"]\n[dims]\n"controller.sta.k1" = [1.0, 2.0]\n',
                     "no controller of the spec uses it"),
 }
