@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, fields
@@ -113,9 +114,16 @@ def params_from_mapping(data: dict[str, Any], source: str = "parameters") -> Pla
 def load_params(name: str = "plant-paper.toml", base_dir: Path | str | None = None) -> PlantParams:
     """Load a parameter file, resolved by ehss_rt.resources.config_path."""
     path = config_path(name, Path(base_dir) if base_dir is not None else None)
+    return _read_params(str(path), path.stat().st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _read_params(path: str, mtime_ns: int) -> PlantParams:
+    """One parse per file version: a sweep builds thousands of plants from one file
+    (PlantParams is frozen, so sharing it is safe)."""
     with open(path, "rb") as fh:
         data = tomllib.load(fh)
-    return params_from_mapping(data, source=str(path))
+    return params_from_mapping(data, source=path)
 
 
 # Remark II, as printed. a7 is printed "[315.55, 0] x 10^7" and a8 "1.64e6 [2.9, 1.4]"
