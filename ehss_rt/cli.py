@@ -284,8 +284,18 @@ def _sweep_common(args: argparse.Namespace) -> None:
         raise ConfigError("--scheduler needs --engine dask")
 
 
+def _quiet_log() -> None:
+    """Trips are what a sweep measures: its table has them; per-run warnings would bury it."""
+    import os
+
+    from ehss_rt.log import configure
+
+    configure(os.environ.get("EHSS_RT_LOG", "error"))
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     _sweep_common(args)
+    _quiet_log()
     from ehss_rt.sweep import load_spec, run_sweep
     from ehss_rt.sweep.results import format_summary
 
@@ -308,6 +318,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def cmd_tune(args: argparse.Namespace) -> int:
     _sweep_common(args)
+    _quiet_log()
     from ehss_rt.sweep import load_spec
     from ehss_rt.sweep.tune import format_tune, tune
 

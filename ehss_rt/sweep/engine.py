@@ -69,29 +69,42 @@ def _base(path: str) -> dict[str, Any]:
     return _BASE_CACHE[path]
 
 
+def run_schema(sensor_driver: str = "sim", valve_driver: str = "sim") -> dict[str, Any]:
+    """The schema of a run config with these drivers (their sections have their options)."""
+    schema: dict[str, Any] = base_schema()
+    schema["sensor"] = _driver_schema("sensor", sensor_driver)
+    schema["valve"] = _driver_schema("valve", valve_driver)
+    return schema
+
+
+def schema_key(schema: dict[str, Any], dotted: str) -> Key | None:
+    node: Any = schema
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node if isinstance(node, Key) else None
+
+
 def point_config(base_path: str, overrides: dict[str, Any]) -> dict[str, Any]:
     """The base config with a point's overrides, each checked by its schema key (as
     ``--set`` would check it)."""
     cfg = copy.deepcopy(_base(base_path))
-    schema: dict[str, Any] = base_schema()
-    # The driver sections' keys depend on the driver named.
     drivers = {role: overrides.get(f"{role}.driver", cfg[role]["driver"])
                for role in ("sensor", "valve")}
+    schema = run_schema(drivers["sensor"], drivers["valve"])
     for role, name in drivers.items():
-        schema[role] = _driver_schema(role, name)
         if name != cfg[role]["driver"]:
             cfg[role] = {k: v.default for k, v in schema[role].items()}
     for dotted, value in overrides.items():
-        parts = dotted.split(".")
-        node, spec = cfg, schema
-        for part in parts[:-1]:
-            if part not in node or not isinstance(node[part], dict):
-                raise ConfigError(f"unknown key {dotted!r}")
-            node, spec = node[part], spec.get(part, {})
-        key = spec.get(parts[-1]) if isinstance(spec, dict) else None
-        if not isinstance(key, Key):
+        key = schema_key(schema, dotted)
+        if key is None:
             raise ConfigError(f"unknown key {dotted!r}")
-        node[parts[-1]] = key.check(dotted, value)
+        *path, last = dotted.split(".")
+        node = cfg
+        for part in path:
+            node = node[part]
+        node[last] = key.check(dotted, value)
     return cfg
 
 

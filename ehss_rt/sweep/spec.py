@@ -339,6 +339,24 @@ def _typed(d: Dim, value: Any) -> Any:
     return value
 
 
+def _int_keys() -> frozenset[str]:
+    """The run config's integer-typed keys: a range over one gives whole numbers."""
+    from ehss_rt.sweep.engine import run_schema
+
+    out = set()
+
+    def walk(node: Any, where: str) -> None:
+        for name, sub in node.items():
+            dotted = f"{where}.{name}" if where else name
+            if isinstance(sub, dict):
+                walk(sub, dotted)
+            elif sub.type is int:
+                out.add(dotted)
+
+    walk(run_schema(), "")
+    return frozenset(out)
+
+
 def _probe(spec: Spec, base: Path, overrides: dict[str, Any]) -> dict[str, Any]:
     try:
         return load_config(base, [f"{k}={_toml(v)}" for k, v in overrides.items()])
@@ -381,10 +399,6 @@ def sample(spec: Spec) -> list[dict[str, Any]]:
 
 def _integral(spec: Spec, row: dict[str, Any]) -> dict[str, Any]:
     """Integer-typed keys get integers (a range over sensor.delay_cycles)."""
-    return {k: (round(v) if k in _int_keys() and isinstance(v, float) else v)
-            for k, v in row.items()}
+    ints = _int_keys()
+    return {k: (round(v) if k in ints and isinstance(v, float) else v) for k, v in row.items()}
 
-
-def _int_keys() -> frozenset[str]:
-    return frozenset({"sensor.delay_cycles", "sensor.noise_seed", "plant.substeps",
-                      "safety.startup_healthy_cycles", "safety.stale_cycles"})
