@@ -6,7 +6,7 @@ and the dask LocalCluster's overhead against the local engine. Prints one JSON o
 
 1. Points per second per core, batch engine vs scalar loop (``ehss-rt run --clock virtual``)
    on the same points, one process each, measured in this run: the ratio is the figure.
-2. ``--points`` points (default 1000: Remark II's working box, 4 controllers x 250) on
+2. ``--points`` points (default 1000: Remark II's working box, 5 controllers x 200) on
    ``--workers`` processes with the local engine: wall time (goal <= 60 s on 2 cores).
 3. The same sweep on a dask LocalCluster of the same worker count: wall time and the ratio
    to (2).
@@ -61,7 +61,8 @@ def per_core(spec_name: str, model: str, kind: str, n_scalar: int, n_batch: int,
 
 
 def sweep(engine: str, points: int, workers: int, duration_s: float | None) -> dict[str, float]:
-    spec = load_spec(config_path(SPEC), samples=max(1, points // 4))
+    n_laws = len(load_spec(config_path(SPEC), samples=1).controllers)
+    spec = load_spec(config_path(SPEC), samples=max(1, points // n_laws))
     if duration_s is not None:
         spec.fixed["loop.duration_s"] = duration_s
     with tempfile.TemporaryDirectory() as tmp:
