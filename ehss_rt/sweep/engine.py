@@ -289,8 +289,14 @@ def connect_dask(scheduler: str | None, workers: int) -> tuple[Any, Any]:
         except (OSError, TimeoutError) as exc:
             raise ConfigError(f"--scheduler {scheduler}: no answer ({exc.__class__.__name__})"
                               ) from None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                           dashboard_address=None, host="127.0.0.1")
+    import dask
+
+    # A task whose worker died is not rescheduled by the scheduler itself (its default is
+    # 3 times): run_dask retries it once and then reports it. An external scheduler keeps
+    # its own setting.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                               dashboard_address=None, host="127.0.0.1")
     return Client(cluster), cluster
 
 

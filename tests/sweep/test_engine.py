@@ -121,3 +121,15 @@ def test_lost_twice_reported_rest_kept(spec_path: Path, tmp_path: Path,
     kept = sorted(p.name for p in (out_dir / "batches").glob("batch-*.npz"))
     assert kept == ["batch-00000.npz", "batch-00002.npz", "batch-00003.npz"]
     assert len(_table(out_dir)["row"]) == 8
+
+
+def test_dask_lost_worker_retried_once(spec_path: Path, tmp_path: Path,
+                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """A dask worker process that dies mid-batch (the nanny starts a new one): the batch is
+    run once more and the table is whole."""
+    monkeypatch.setattr(engine, "run_batch", _dying_run_batch(tmp_path, always=False))
+    out = run_sweep(load_spec(spec_path), engine="dask", workers=2, batch_size=3,
+                    out_dir=tmp_path / "o", progress=False, plots=False)
+    # a batch the scheduler had already given the dead worker is lost with it (retried too)
+    assert 1 in out["retried_batches"] and not out["failed_batches"]
+    assert out["points"] == 10
