@@ -33,6 +33,7 @@ then compares the base gains and the tuned ones: worst, median, distributions.
 from __future__ import annotations
 
 import copy
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -166,6 +167,11 @@ def tune(spec: Spec, engine: str = "local", workers: int | None = None,
                             "best_gains": cands[best], "median_cost": float(np.median(costs)),
                             "candidates": len(cands),
                             "wall_s": time.monotonic() - t0})
+            if progress is not False:  # one line per generation, terminal or not
+                gains = ", ".join(f"{k.split('.')[-1]} {v:.4g}" for k, v in cands[best].items())
+                print(f"tune: generation {len(history)}: best {costs[best]:.3f} s ({gains}), "
+                      f"median {np.median(costs):.3f} s, {time.monotonic() - t0:.0f} s",
+                      file=sys.stderr, flush=True)
             return np.array(costs)
 
         result = differential_evolution(
