@@ -38,7 +38,8 @@ STARTING, RUNNING, TRIPPED = 0, 1, 3  # ehss_rt.safety's states that a sweep poi
 # Keys whose value shapes the computation: one batch holds points that agree on all of them.
 STRUCTURE_KEYS: tuple[tuple[str, ...], ...] = (
     ("loop", "rate_hz"), ("loop", "duration_s"), ("plant", "model"), ("plant", "front_end"),
-    ("plant", "substeps"), ("controller", "kind"), ("controller", "sta", "discretization"),
+    ("plant", "substeps"), ("plant", "force"), ("plant", "pressure_dynamics"),
+    ("controller", "kind"), ("controller", "sta", "discretization"),
     ("controller", "sta", "anti_windup"), ("controller", "differentiator", "discretization"),
     ("controller", "do", "form"), ("controller", "ntsm", "velocity"), ("reference", "kind"),
     ("disturbance", "kind"),
@@ -48,6 +49,8 @@ STRUCTURE_KEYS: tuple[tuple[str, ...], ...] = (
 def _get(cfg: dict[str, Any], path: tuple[str, ...]) -> Any:
     node: Any = cfg
     for part in path:
+        if not isinstance(node, dict) or part not in node:
+            return None  # a key this version of the schema does not have
         node = node[part]
     return node
 
@@ -104,6 +107,7 @@ class _Rk4Batch:
         c = np.array([p._c for p in plants], dtype=float).T  # constants x N
         self.c = [c[j].copy() for j in range(c.shape[0])]
         self.inv_h_max = plants[0]._inv_h_max
+        self.signed = getattr(plants[0], "_signed", True)  # the force option, where it exists
         self.initial = np.array([p.state() for p in plants], dtype=float).T.copy()
         n = len(plants)
         self.k = [np.empty((self.n_states, n)) for _ in range(4)]
@@ -163,13 +167,17 @@ class FullBatch(_Rk4Batch):
         return self.x[6]
 
     def _rhs(self, x: np.ndarray, iref: np.ndarray, out: np.ndarray) -> None:
-        (r1, r2, _, _, _, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl, inv_ml, _,
-         inv_tau, _, _) = self.c  # fmt: skip
+        c = self.c  # FullPlant._c, by position
+        r1, r2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl, inv_ml, inv_tau = (
+            c[0], c[1], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15],
+            c[16], c[17], c[19])
+        beta2 = c[22] if len(c) > 22 else beta  # chamber 2's (negated for Eq. 17 as printed)
         i, xs, vs, p1, p2, xl, vl = x
         rl = r2 - r1 * xs  # Eq. 2
         out[0] = (iref - i) * inv_tau
         out[1] = vs
-        out[2] = cf * i * np.abs(i) / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12, signed force
+        force = np.abs(i) if self.signed else i  # sign(i) i^2 (two solenoids) or Eq. 9's i^2
+        out[2] = cf * i * force / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12
         pos = xs >= 0.0
         d1 = np.where(pos, ps - p1, p1)
         d2 = np.where(pos, p2, ps - p2)
@@ -177,7 +185,7 @@ class FullBatch(_Rk4Batch):
         q1 = cqx * d1 / np.sqrt(np.sqrt(d1 * d1 + dp2reg))
         q2 = cqx * d2 / np.sqrt(np.sqrt(d2 * d2 + dp2reg))
         out[3] = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-        out[4] = beta * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
+        out[4] = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
         out[5] = vl
         out[6] = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
 
@@ -203,11 +211,13 @@ class IntervalBatch(_Rk4Batch):
         return self.x[5]
 
     def _rhs(self, x: np.ndarray, iref: np.ndarray, out: np.ndarray) -> None:
-        _, _, _, a4, a5, a6, a7, a8, a9, a10, _, inv_tau, _, _, _, _ = self.c
+        c = self.c  # IntervalPlant._c, by position
+        a4, a5, a6, a7, a8, a9, a10, inv_tau = c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[11]
         x1, x2, x3, x4, _, x6 = x
         out[0] = (iref - x1) * inv_tau
         out[1] = x3  # 23b
-        out[2] = a4 * x1 * np.abs(x1) - a5 * x3 - a6 * x2  # 23c, signed force
+        force = np.abs(x1) if self.signed else x1
+        out[2] = a4 * x1 * force - a5 * x3 - a6 * x2  # 23c
         out[3] = a7 * x2 - a8 * x6  # 23d
         out[4] = x6  # 23e
         out[5] = a9 * x4 - a10 * x6  # 23f
