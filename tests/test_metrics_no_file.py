@@ -28,3 +28,15 @@ def test_metrics_without_a_recording_match_the_recorded_ones(
     for key in KEYS:
         assert memory[key] == recorded[key], key
     assert memory["cycles_live"] == 3000 - 10  # all but the start-up gate's cycles
+
+
+def test_trace_takes_every_column_of_the_loop() -> None:
+    """The in-memory trace's append takes the loop's columns by position: a column added to
+    the loop must be added there too (or the run fails at its first cycle)."""
+    import inspect
+
+    from ehss_rt.loop import COLUMNS
+    from ehss_rt.metrics import MetricsTrace
+
+    params = tuple(inspect.signature(MetricsTrace(1).appender()).parameters)
+    assert params == COLUMNS

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 import tempfile
 import time
@@ -65,11 +66,13 @@ def sweep(engine: str, points: int, workers: int, duration_s: float | None) -> d
     spec = load_spec(config_path(SPEC), samples=max(1, points // n_laws))
     if duration_s is not None:
         spec.fixed["loop.duration_s"] = duration_s
+    t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         out = run_sweep(spec, engine=engine, workers=workers, out_dir=Path(tmp) / "o",
                         progress=False, plots=False)
+    total_s = time.perf_counter() - t0  # with the cluster's start and the table's files
     return {"engine": engine, "points": out["points"], "workers": out["workers"],
-            "batch_size": out["batch_size"], "wall_s": out["wall_s"],
+            "batch_size": out["batch_size"], "wall_s": out["wall_s"], "total_s": total_s,
             "points_per_s": out["points_per_s"], "duration_s": out["duration_s"]}
 
 
@@ -81,22 +84,37 @@ def main() -> int:
     p.add_argument("--scalar-points", type=int, default=8)
     p.add_argument("--batch-points", type=int, default=500)
     p.add_argument("--skip-dask", action="store_true")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="local and dask sweeps, alternating, this many times each")
     p.add_argument("--skip-sweep", action="store_true")
+    p.add_argument("--skip-per-core", action="store_true")
     args = p.parse_args()
     out: dict[str, object] = {
         "date": time.strftime("%Y-%m-%d %H:%M"), "cpus": os.cpu_count(),
         "load_average_1min_at_start": os.getloadavg()[0],
-        "per_core": [per_core(SPEC, model, kind, args.scalar_points, args.batch_points,
-                              args.duration)
-                     for model, kind in (("interval", "sta_do"), ("full", "sta_do"))],
     }
+    if not args.skip_per_core:
+        out["per_core"] = [per_core(SPEC, model, kind, args.scalar_points, args.batch_points,
+                                    args.duration)
+                           for model, kind in (("interval", "sta_do"), ("full", "sta_do"))]
     if not args.skip_sweep:
-        local = sweep("local", args.points, args.workers, args.duration)
-        out["sweep_local"] = local
-        if not args.skip_dask:
-            dask = sweep("dask", args.points, args.workers, args.duration)
-            out["sweep_dask"] = dask
-            out["dask_over_local_wall"] = dask["wall_s"] / local["wall_s"]
+        runs: dict[str, list[dict[str, float]]] = {"local": [], "dask": []}
+        for _ in range(args.repeats):  # alternating: both see the same drift of the load
+            runs["local"].append(sweep("local", args.points, args.workers, args.duration))
+            if not args.skip_dask:
+                runs["dask"].append(sweep("dask", args.points, args.workers, args.duration))
+        for engine, rs in runs.items():
+            if rs:
+                walls = sorted(r["wall_s"] for r in rs)
+                out[f"sweep_{engine}"] = {**rs[0], "wall_s": statistics.median(walls),
+                                          "wall_s_runs": walls,
+                                          "points_per_s": rs[0]["points"] /
+                                          statistics.median(walls)}
+        if runs["dask"]:
+            ratios = [d["wall_s"] / loc["wall_s"]
+                      for d, loc in zip(runs["dask"], runs["local"], strict=True)]
+            out["dask_over_local_wall"] = statistics.median(ratios)
+            out["dask_over_local_wall_runs"] = ratios
     out["load_average_1min_at_end"] = os.getloadavg()[0]
     json.dump(out, sys.stdout, indent=2)
     print()
