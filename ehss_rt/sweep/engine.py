@@ -296,7 +296,7 @@ def connect_dask(scheduler: str | None, workers: int) -> tuple[Any, Any]:
     # its own setting.
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                               dashboard_address=None, host="127.0.0.1")
+                               dashboard_address="127.0.0.1:0", host="127.0.0.1")
     return Client(cluster), cluster
 
 
