@@ -29,6 +29,7 @@ import numpy as np
 
 from ehss_rt.config import ConfigError
 from ehss_rt.metrics import SETTLING_BAND
+from ehss_rt.runner import command_limit
 
 TRIP_NONE, TRIP_POSITION, TRIP_VELOCITY, TRIP_NOT_FINITE, TRIP_REFUSED = 0, 1, 2, 3, 4
 TRIP_NAMES = ("", "position_limit", "velocity_limit", "not_finite", "refused")
@@ -339,13 +340,10 @@ class StaDoLaw:
         n = len(laws)
         self.rho_hat = np.zeros(n)
         self.u_prev = np.zeros(n)
-        # Where the loop reports the command the valve got (``u_applied_v``), that is the
-        # observer's known input; a law without it keeps its own limited command.
-        self.fed_applied = hasattr(laws[0], "u_applied_v")
 
     def applied(self, u_out: np.ndarray) -> None:
-        if self.fed_applied:
-            self.u_prev = u_out
+        """The loop reports what the valve got: the observer's known input (Eq. 41)."""
+        self.u_prev = u_out
 
     def reset(self, mask: np.ndarray) -> None:
         self.sta.reset(mask)
@@ -449,9 +447,10 @@ def make_laws(cfgs: Sequence[dict[str, Any]]) -> tuple[Any, np.ndarray]:
     fallback = None
     for i, (cfg, ccfg) in enumerate(zip(cfgs, ctrl_cfgs, strict=True)):
         dt_s = 1.0 / cfg["loop"]["rate_hz"]
+        u_max = command_limit(cfg).u_max_v  # the runner's one limit, for the anti-windup
         try:
-            law = make_controller(ccfg, dt_s, cfg["safety"]["u_max_v"])
-            fallback = fallback or (ccfg, dt_s, cfg["safety"]["u_max_v"])
+            law = make_controller(ccfg, dt_s, u_max)
+            fallback = fallback or (ccfg, dt_s, u_max)
         except ValueError:
             refused[i] = True
             law = None
@@ -473,7 +472,11 @@ class Supervisors:
     def __init__(self, cfgs: Sequence[dict[str, Any]], dt_s: float) -> None:
         from ehss_rt.safety import Supervisor
 
-        sups = [Supervisor(cfg["safety"], dt_s, None) for cfg in cfgs]
+        sups = []
+        for cfg in cfgs:  # as the runner builds it: the one command limit of the run
+            limit = command_limit(cfg)
+            sups.append(Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,
+                                    "slew_v_per_s": limit.slew_v_per_s}, dt_s, None))
         self.u_max = np.array([s.u_max for s in sups])
         self.pos_min = np.array([s.pos_min for s in sups])
         self.pos_max = np.array([s.pos_max for s in sups])
