@@ -11,7 +11,11 @@ Watched every cycle, never blocking (reception: :mod:`drivers.can_bus`):
 * the heartbeat (0x700 + node): FAULT when none for ``heartbeat_timeout_ms`` or when the node
   says it is not operational (0x05);
 * a boot-up message (0x700 + node, data [00]) after the node was seen: the node reset, and
-  with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened.
+  with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened;
+* the bus health from error frames (:class:`drivers.can_bus.BusHealth`): error passive or
+  bus off is a FAULT with that reason.
+
+Only standard-id data frames of the configured COB-IDs are read (drivers/can_bus.py).
 """
 
 from __future__ import annotations
@@ -21,10 +25,11 @@ import time
 from typing import Any, ClassVar
 
 from ehss_rt.drivers import can_bus
-from ehss_rt.drivers.base import FAULT, OK, STALE, Driver, PositionSample
+from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 from ehss_rt.drivers.device_clock import DeviceClock
+from ehss_rt.drivers.sample_age import AgeLimits
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 _FORMATS = {(2, True): "h", (2, False): "H", (4, True): "i", (4, False): "I"}
 
@@ -86,24 +91,23 @@ class CanPositionSensor(Driver):
         self.size = options["size"]
         self.need = self.offset + self.size
         if self.need > 8:
-            raise ValueError("sensor: byte_offset + size exceeds the 8 data bytes of a frame")
+            raise ConfigError("sensor: byte_offset + size exceeds the 8 data bytes of a frame")
         self.unpack_from = position_struct(self.size, options["signed"],
                                            options["byte_order"]).unpack_from
         self.scale = options["scale_m_per_count"]
         self.offset_m = options["offset_m"]
-        self.stale_ns = int(options["stale_after_ms"] * 1e6)
-        self.fault_ns = int(options["fault_after_ms"] * 1e6)
+        self.ages = AgeLimits(options["stale_after_ms"], options["fault_after_ms"], "PDO")
+        self.stale_ns = self.ages.stale_ns
+        self.fault_ns = self.ages.fault_ns
         self.sync_ns = int(options["sync_period_us"] * 1000)
         self.heartbeat = can_bus.Heartbeat(self.node, options["heartbeat_timeout_ms"])
         # one PDO per event-timer period (or per SYNC): see drivers/device_clock.py
         period_ns = self.sync_ns if options["transmission"] == "sync" and self.sync_ns else \
             int(options["event_timer_ms"] * 1e6)
         self.clock = DeviceClock(period_ns, self.fault_ns)
+        self.send_slack_ns = min(period_ns, 5_000_000)
         self.shared: can_bus.SharedBus | None = None
         self.sample = PositionSample()
-        self._r_stale = f"newest PDO older than {options['stale_after_ms']} ms"
-        self._r_timeout = f"no PDO for {options['fault_after_ms']} ms"
-        self._r_none = "no PDO yet"
         self._r_restart = "SYNC restarted, waiting for its PDO"
         self._r_short = f"PDO shorter than {self.need} bytes"
         self._reset()
@@ -169,9 +173,12 @@ class CanPositionSensor(Driver):
         if shared is None:
             return
         self.shared = None
-        shared.unsubscribe(self.pdo_id)
-        shared.unsubscribe(self.hb_id)
-        can_bus.release(shared)
+        try:
+            shared.unsubscribe(self.pdo_id)
+            shared.unsubscribe(self.hb_id)
+            can_bus.release(shared)
+        except Exception:  # noqa: S110 - closing must not raise; the bus is let go either way
+            pass
 
     # -- reception ------------------------------------------------------------------------------
 
@@ -184,7 +191,11 @@ class CanPositionSensor(Driver):
         self.pdos += 1
         sample = self.sample
         sample.position_m = self.unpack_from(data, self.offset)[0] * self.scale + self.offset_m
-        sample.stamp_ns = self.clock.stamp(stamp_ns, 1)
+        # rx = "poll": no value seen now can be older than the previous empty poll allows
+        # (one period of slack for the node's own send latency); a notifier gives no bound
+        after = self.shared.rx_after_ns if self.shared is not None else 0
+        sample.stamp_ns = self.clock.stamp(stamp_ns, 1, 0,
+                                           after - self.send_slack_ns if after else 0)
 
     # -- the cycle ------------------------------------------------------------------------------
 
@@ -216,34 +227,25 @@ class CanPositionSensor(Driver):
             shared.service()
             now = time.monotonic_ns()
             stamp = sample.stamp_ns
-            sample.age_ns = now - stamp if stamp else 0
             hb = self.heartbeat.problem(now)
-            if shared.error is not None:
+            bus_fault = shared.fault
+            if bus_fault is not None:
+                sample.age_ns = now - stamp if stamp else 0
                 sample.status = FAULT
-                sample.reason = shared.error
+                sample.reason = bus_fault
             elif hb is not None:
+                sample.age_ns = now - stamp if stamp else 0
                 sample.status = FAULT
                 sample.reason = hb
             elif 0 < stamp < self.sync_restart_ns and now - self.sync_restart_ns <= self.fault_ns:
+                sample.age_ns = now - stamp
                 sample.status = STALE
                 sample.reason = self._r_restart
-            elif not stamp:
-                if now - self.opened_ns > self.fault_ns and self.opened_ns:
-                    sample.status = FAULT
-                    sample.reason = self._r_short if self.short else self._r_timeout
-                else:
-                    sample.status = STALE
-                    sample.reason = self._r_none
-            elif sample.age_ns > self.fault_ns:
-                sample.status = FAULT
-                sample.reason = self._r_short if self.short else self._r_timeout
-            elif sample.age_ns > self.stale_ns:
-                sample.status = STALE
-                sample.reason = self._r_stale
+            elif self.short:
+                self.ages.classify(sample, now, self.opened_ns, self._r_short)
             else:
-                sample.status = OK
-                sample.reason = ""
+                self.ages.classify(sample, now, self.opened_ns)
         except Exception as exc:  # the cycle must go on; the supervisor trips on FAULT
             sample.status = FAULT
-            sample.reason = f"CAN position driver error: {exc!r}"
+            sample.reason = f"CAN position driver error: {type(exc).__name__}: {exc}"
         return sample
