@@ -133,3 +133,14 @@ def test_dask_lost_worker_retried_once(spec_path: Path, tmp_path: Path,
     # a batch the scheduler had already given the dead worker is lost with it (retried too)
     assert 1 in out["retried_batches"] and not out["failed_batches"]
     assert out["points"] == 10
+
+
+def test_progress_bar_on_stderr(capsys: pytest.CaptureFixture[str]) -> None:
+    bar = engine.ProgressBar(10, "sweep", enabled=True)
+    bar.update(5, force=True)
+    bar.close()
+    err = capsys.readouterr().err
+    assert err.startswith("\rsweep [") and " 50.0 % 5/10 points" in err and err.endswith("\n")
+    quiet = engine.ProgressBar(10, enabled=False)
+    quiet.update(5, force=True)
+    assert capsys.readouterr().err == ""
