@@ -89,11 +89,16 @@ def test_bad_command_line_flag_is_exit_2(cli):
 
 
 def test_every_shipped_config_loads():
+    from ehss_rt.sweep import load_spec
+
     folder = config_path("bench-sim.toml").parent
     names = sorted(p.name for p in folder.glob("*.toml") if p.name != "plant-paper.toml")
     assert "bench-sim.toml" in names
     for name in names:
-        load_config(name)
+        if name.startswith(("sweep-", "tune-")):  # `ehss-rt sweep` / `tune` specs
+            load_spec(name)
+        else:
+            load_config(name)
 
 
 def test_overrides_parse_toml_values_and_bare_words():
