@@ -38,6 +38,13 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-plot", action="store_true", help="do not write a PNG")
     p.add_argument("--json", action="store_true", help="one JSON object on stdout")
     p.add_argument("--quiet", action="store_true", help="no status line")
+    p.add_argument("--console", metavar="[HOST:]PORT",
+                   help="live console (web page + API) on HOST:PORT (default host 127.0.0.1)")
+    p.add_argument("--console-token", metavar="[NAME:]SECRET",
+                   help="operator token for every write (default: $EHSS_RT_CONSOLE_TOKEN, "
+                        "else one is generated and printed)")
+    p.add_argument("--stream", metavar="udp://HOST:PORT",
+                   help="stream channels as PlotJuggler UDP JSON")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,8 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="held-out points for the before/after report")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
-    flt.add_argument("--paths", default="sim,modbus-tcp,serial,can",
-                     help="comma-separated: sim, modbus-tcp, serial, can")
+    flt.add_argument("--paths", default="sim,modbus-tcp,modbus-rtu,serial,can",
+                     help="comma-separated: sim, modbus-tcp, modbus-rtu, serial, can")
     return parser
 
 
@@ -135,6 +142,11 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         from ehss_rt.runner import default_recording_path
 
         args.record = str(cfg["record"]["path"] or default_recording_path(cfg))
+    console = None
+    if args.console is not None or args.stream is not None:
+        from ehss_rt.console import make_options
+
+        console = make_options(args.console, args.console_token, args.stream)
     wrap = work = None
     if dry_run and args.fault:
         from ehss_rt.faults import parse_faults, work_injector_for, wrapper_for
@@ -145,7 +157,7 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         status = _start_status(args, cfg_live)
         try:
             result = run(cfg_live, record_path=args.record, dry_run=dry_run, wrap_drivers=wrap,
-                         work_injector=work)
+                         work_injector=work, console=console)
         finally:
             if status is not None:
                 status.terminate()
@@ -204,12 +216,14 @@ def _start_status(args: argparse.Namespace, cfg: dict[str, Any]) -> Any:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from ehss_rt.recorder import read_events
     from ehss_rt.report import control_metrics, export_csv, export_mat, plot
 
     path = Path(args.recording)
     if not path.is_file():
         raise ConfigError(f"recording not found: {path}")
     out: dict[str, Any] = control_metrics(path)
+    out["events"] = read_events(path)
     if args.plot:
         out["plot"] = plot(path, args.plot)
     if args.csv:
@@ -219,9 +233,14 @@ def cmd_report(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(out)
     else:
+        events = out.pop("events")
         width = max(len(k) for k in out)
         for key, value in out.items():
             print(f"  {key:<{width}}  {value}")
+        for e in events:
+            print(f"  event  cycle {e.get('cycle')}  t {e.get('t_s')} s  {e.get('name')}: "
+                  f"{e.get('old')} -> {e.get('new')}  ({e.get('who')})"
+                  + (f"  {e['detail']}" if e.get("detail") else ""))
     return 0
 
 

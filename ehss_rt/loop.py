@@ -134,7 +134,7 @@ class Loop:
                  duration_s: float, relative_reference: bool, overrun_startup_cycles: int,
                  overrun_max_consecutive: int, overrun_max_total: int,
                  work_injector: Any = None, stop: StopRequests | None = None,
-                 stop_baseline: int = 0) -> None:
+                 stop_baseline: int = 0, mailbox: Any = None) -> None:
         self.clock = clock
         self.sensor = sensor
         self.valve = valve
@@ -152,6 +152,13 @@ class Loop:
         self.work_injector = work_injector  # fault injection: extra work inside the cycle
         self.stop = stop or StopRequests()
         self.stop_baseline = stop_baseline  # stops counted before this run are not its own
+        # Live parameter changes (ehss_rt.console.mailbox): without a console, a byte that
+        # never changes, so the cycle is the same code either way.
+        if mailbox is None:
+            from ehss_rt.console.mailbox import NullMailbox
+
+            mailbox = NullMailbox()
+        self.mailbox = mailbox
         self.stats = LoopStats()
         self.t_enable_s = 0.0
         self.periods_elapsed = 0  # set by run(): cycles run + periods skipped
@@ -168,6 +175,10 @@ class Loop:
         record_us = 0.0  # the previous cycle's record time (see the module's docstring)
         wall0 = time.perf_counter()
         start = clock.now_ns() + period
+        mailbox = self.mailbox
+        request = mailbox.view  # byte 0: the console's request number
+        request_seen, state_seen = request[0], sup.state
+        mailbox.started(start, period)
         k = 0
         while k < n_cycles and sup.cycles_left != 0:
             deadline = start + k * period
@@ -184,6 +195,8 @@ class Loop:
                 deadline += missed * period
             t0 = perf()
             t_s = k * dt
+            if request[0] != request_seen or sup.state != state_seen:  # cycle boundary
+                request_seen, state_seen = mailbox.service(k, t_s, sup.state)
             sample = sensor.read()  # read
             t1 = perf()
             ref_m = ref.at(t_s - self.t_enable_s)  # control
