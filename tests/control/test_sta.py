@@ -91,7 +91,9 @@ def test_implicit_solves_implicit_equations(
         assert sigma == (1.0 if w > 0.0 else -1.0)
         assert v_next == pytest.approx(v - h * k2 * sigma, rel=1e-12, abs=1e-15)
         rhs = s + h * (-k1 * sqrt(abs(s_next)) * sigma + v_next)
-        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * scale)
+        # rounding is relative to the largest term of the identity, h k1 |s+|^(1/2) included
+        largest = scale + h * k1 * sqrt(abs(s_next))
+        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * largest)
     assert abs(v_next - v) <= h * k2 * (1.0 + 1e-9) + 1e-15 * abs(v)
 
 
