@@ -272,11 +272,17 @@ def identify_input_gain(plant_cfg: dict[str, Any] | None = None, base_dir: Path 
     plant: +u_v and -u_v from rest, the steady load velocity over u, averaged over both signs
     (the rod side makes them differ). The solenoid force goes as i|i|, so the secant gain grows
     with |u|; 1.5 V is the STA's largest command on the paper's step (k1 sqrt(0.1 m) = 1.49 V).
+    A leg ends early, on the velocity it has then, when the load comes within 10 mm of a stroke
+    end: a fast plant (the interval box's upper a7) would otherwise be stopped by the end stop
+    and read as half its gain.
     """
     gains = []
     for sign in (1.0, -1.0):
         plant = make_plant(plant_cfg, base_dir)
+        stroke_m = plant.params.stroke
         for _ in range(round(seconds / dt_s)):
             plant.step(sign * u_v, dt_s)
+            if not 0.01 <= plant.position_m <= stroke_m - 0.01:
+                break
         gains.append(plant.velocity_mps / (sign * u_v))
     return 0.5 * (gains[0] + gains[1])

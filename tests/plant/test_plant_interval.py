@@ -138,3 +138,14 @@ def test_make_plant_finds_parameters_beside_the_config(tmp_path: Path) -> None:
     assert plant.params.b_l == 500.0
     plant = make_plant({"parameters": "rig.toml"}, base_dir=tmp_path)
     assert plant.params.b_l == 500.0
+
+
+def test_b0_of_a_fast_plant_is_not_cut_by_the_end_stop():
+    """At the box's upper a7 the -1.5 V leg from 0.05 m reaches the stroke end within its 2 s.
+    The reference: the same two legs from mid-stroke (0.15 m), where neither leg meets an end
+    (velocity x 2 s = 0.09 m < 0.14 m), so nothing cuts them."""
+    from ehss_rt.plant import identify_input_gain
+
+    fast = {"model": "interval", "a": {"a7": 3.16e9}}
+    reference = identify_input_gain({**fast, "initial_position_m": 0.15})
+    assert identify_input_gain(fast) == pytest.approx(reference, rel=0.02)
