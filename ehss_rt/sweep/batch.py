@@ -241,18 +241,30 @@ def make_batch_plant(cfgs: Sequence[dict[str, Any]]) -> FullBatch | IntervalBatc
 def identify_input_gain(cfgs: Sequence[dict[str, Any]], u_v: float | None = None,
                         seconds: float = 2.0, dt_s: float = 1e-3) -> np.ndarray:
     """ehss_rt.plant.identify_input_gain for every point at once."""
-    from ehss_rt.plant import IDENTIFY_U_V
+    from ehss_rt.plant import IDENTIFY_U_V, make_plant
 
     u_v = IDENTIFY_U_V if u_v is None else u_v
     plant = make_batch_plant(cfgs)
+    # as the scalar test: a leg ends on its velocity when the load comes within 10 mm of an end
+    stroke_m = np.array([make_plant({**c["plant"], "_base_dir": c.get("_base_dir", "")})
+                         .params.stroke for c in cfgs])
     gains = []
     n = len(cfgs)
     for sign in (1.0, -1.0):
         plant.reset()
         u = np.full(n, sign * u_v)
+        gain = np.zeros(n)
+        ended = np.zeros(n, dtype=bool)
         for _ in range(round(seconds / dt_s)):
             plant.step(u, dt_s)
-        gains.append(plant.velocity / (sign * u_v))
+            pos = plant.position
+            leaving = ~ended & ((pos < 0.01) | (pos > stroke_m - 0.01))
+            gain[leaving] = plant.velocity[leaving] / (sign * u_v)
+            ended |= leaving
+            if ended.all():
+                break
+        gain[~ended] = plant.velocity[~ended] / (sign * u_v)
+        gains.append(gain)
     return 0.5 * (gains[0] + gains[1])
 
 
