@@ -206,9 +206,21 @@ def _accessors(name: str, ctrl: Any, ref: Any, sup: Any, loop: Any) -> tuple[Any
                 lambda v, t: _sine_frequency(ref, t - loop.t_enable_s, v))
         attr = _REFERENCE_ATTRS.get((type(ref).__name__, key), key)
         return (lambda: getattr(ref, attr)), (lambda v, t: setattr(ref, attr, v))
-    attr = {"u_max_v": "u_max", "position_min_m": "pos_min", "position_max_m": "pos_max",
+    if key == "u_max_v":
+        return (lambda: sup.u_max), (lambda v, t: _tighten_command_limit(ctrl, sup, v))
+    attr = {"position_min_m": "pos_min", "position_max_m": "pos_max",
             "velocity_max_mps": "vel_max"}[key]
     return (lambda: getattr(sup, attr)), (lambda v, t: setattr(sup, attr, v))
+
+
+def _tighten_command_limit(ctrl: Any, sup: Any, volts: float) -> None:
+    """One command limit, live too: the supervisor's clamp and the u_max of the law's
+    anti-windup (and of the STA core inside STA+DO / NTSM) move together, so the law never
+    integrates against a limit the valve no longer gets. Only tightening is allowed live."""
+    sup.u_max = volts
+    for law in (ctrl, getattr(ctrl, "sta", None)):
+        if law is not None and getattr(law, "u_max_v", volts) > volts:
+            law.u_max_v = volts
 
 
 # Where a reference keeps a config key under another name (a ramp's travel is a bound).

@@ -266,3 +266,25 @@ def test_a_recording_written_again_starts_a_new_event_stream(tmp_path):
         assert rec.close() == 1
         assert [e["old"] for e in read_events(path)] == [run]
     assert events_path(path).name == "r.ehrec.events"
+
+
+def test_a_live_command_limit_reaches_the_laws_anti_windup():
+    """One command limit (the README): lowering safety.u_max_v live moves the supervisor's
+    clamp and the u_max the STA core's anti-windup integrates against, together. The STA's
+    integrator at 7 V with the load below the target winds on against a 10 V limit; against
+    the live 5 V limit the output is saturated and the integrator must hold."""
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import bind
+
+    cfg = load_config(None)
+    resolved = {**cfg["controller"], "kind": "sta_do"}
+    law = StaDo(4.7, 0.01, 1e-3, u_max_v=10.0, b0=0.0078)
+    sup = SimpleNamespace(u_max=10.0, pos_min=0.005, pos_max=0.295, vel_max=0.5)
+    limit = {b.name: b for b in bind(declared(cfg, resolved), law, None, sup, None)}
+    limit["safety.u_max_v"].set(5.0, 0.0)
+    assert (sup.u_max, law.sta.u_max_v) == (5.0, 5.0)
+    law.sta.v = 7.0
+    for _ in range(50):
+        assert abs(law.step(0.1, 0.099)) <= 5.0
+    assert law.sta.v == 7.0
