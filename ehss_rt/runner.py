@@ -55,6 +55,8 @@ class RunResult:
     valve_safe_confirmed: bool = True  # every safe() of the valve in the run was confirmed
     valve_safe_reason: str | None = None  # why the first one was not
     driver_errors: list[str] = field(default_factory=list)  # exceptions the guards caught
+    metrics: dict[str, Any] | None = None  # recording off: from the run kept in memory
+    trace: dict[str, Any] | None = None  # recording off: the columns the metrics came from
 
 
 def package_versions() -> dict[str, str]:
@@ -209,7 +211,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         path = Path(record_path or cfg["record"]["path"] or default_recording_path(cfg))
         path.parent.mkdir(parents=True, exist_ok=True)
     else:
-        from ehss_rt.recorder import NullRecorder
+        from ehss_rt.metrics import MetricsTrace
 
     loop = Loop(clock=clock, sensor=sensor, valve=valve, controller=controller,
                 reference=reference, supervisor=supervisor, recorder=None,
@@ -266,8 +268,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         if path is not None:
             recorder = Recorder(path, COLUMNS, header, rate_hz=loop_cfg["rate_hz"],
                                 overwrite=True)
-        else:
-            recorder = NullRecorder()
+        else:  # no file, but the metrics still need the run
+            recorder = MetricsTrace(loop.n_cycles)
         recorder.open()
         loop.recorder = recorder
         if live is not None:
@@ -305,6 +307,12 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     if sup.valve_unsafe_reason is not None:
         log.warning("valve.not_confirmed_safe", reason=sup.valve_unsafe_reason,
                     action="use the hardware e-stop")
+    metrics = trace = None
+    if path is None:
+        from ehss_rt.report import metrics_from_columns
+
+        trace = recorder.columns()
+        metrics = metrics_from_columns(trace, loop_cfg["rate_hz"])
     log.info("run.end", cycles=stats.cycles, skipped=stats.skipped, overruns=stats.overruns,
              rows_recorded=rows, wall_s=round(stats.wall_s, 3))
     return RunResult(
@@ -316,7 +324,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         rows_recorded=rows, header=header, dry_run=dry_run,
         stopped_by_operator=STOP.count > stop_baseline,
         valve_safe_confirmed=sup.valve_unsafe_reason is None,
-        valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors)
+        valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors,
+        metrics=metrics, trace=trace)
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
@@ -354,6 +363,8 @@ def summarise(result: RunResult, cfg: dict[str, Any], plot: str | None) -> dict[
     out: dict[str, Any] = {}
     if result.recording:
         out.update(control_metrics(result.recording))
+    elif result.metrics is not None:
+        out.update(result.metrics)
     out.update(timing_summary(stats))
     out.update({
         "cycles": stats.cycles, "cycles_planned": result.cycles_planned,

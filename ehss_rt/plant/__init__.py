@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from ehss_rt.plant.full import FORCES, FRONT_ENDS, PRESSURE_DYNAMICS, FullPlant
-from ehss_rt.plant.interval import IntervalPlant
+from ehss_rt.plant.interval import COEFFICIENT_NAMES, IntervalPlant
 from ehss_rt.plant.params import (
     LAND_REL_TOL,
     PAPER_INTERVALS,
@@ -15,6 +15,7 @@ from ehss_rt.plant.params import (
     coefficient_intervals,
     compare_intervals,
     load_params,
+    params_from_mapping,
 )
 from ehss_rt.resources import config_path
 
@@ -29,6 +30,7 @@ __all__ = [
     "format_model_report",
     "load_params",
     "make_plant",
+    "override_params",
     "model_report",
     "resolve_plant_config",
 ]
@@ -50,6 +52,10 @@ PLANT_DEFAULTS: dict[str, Any] = {
     "tau_s": None,
     "coefficients": "mid",
     "seed": 0,
+    # Per-run overrides (a sweep point, `--set plant.params.beta=...`): entries of the
+    # parameter file by name, and interval-model coefficients a1..a10 (None = unchanged).
+    "params": {},
+    "a": {},
 }
 
 
@@ -85,6 +91,8 @@ def resolve_plant_config(
         raise ValueError(f"[plant] pressure_dynamics must be one of {PRESSURE_DYNAMICS}, "
                          f"got {merged['pressure_dynamics']!r}")
     params = load_params(str(merged["parameters"]), base_dir)
+    params = override_params(params, merged["params"] or {})
+    merged["a"] = _coefficient_overrides(merged["a"] or {})
     if merged["i_fs_a"] is None:
         merged["i_fs_a"] = params.i_fs
     if merged["tau_s"] is None:
@@ -121,8 +129,29 @@ def make_plant(
         "tau_s": cfg["tau_s"],
     }
     if cfg["model"] == "interval":  # Eq. 23d is already the paper's (see interval.py)
-        return IntervalPlant(params, coefficients=cfg["coefficients"], seed=cfg["seed"], **common)
+        return IntervalPlant(params, coefficients=cfg["coefficients"], seed=cfg["seed"],
+                             overrides=cfg["a"], **common)
     return FullPlant(params, pressure_dynamics=cfg["pressure_dynamics"], **common)
+
+
+def override_params(params: PlantParams, given: dict[str, Any]) -> PlantParams:
+    """The parameter file's values with some replaced (None = keep); checked like the file."""
+    changes = {k: v for k, v in given.items() if v is not None}
+    if not changes:
+        return params
+    return params_from_mapping({**params.as_dict(), **changes}, source="[plant.params]")
+
+
+def _coefficient_overrides(given: dict[str, Any]) -> dict[str, float]:
+    out = {}
+    for name, v in given.items():
+        if name not in COEFFICIENT_NAMES:
+            raise ValueError(f"[plant.a]: unknown coefficient '{name}' (known: a1..a10)")
+        if v is not None:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ValueError(f"[plant.a] {name} must be a number, got {v!r}")
+            out[name] = float(v)
+    return out
 
 
 def model_report(
@@ -243,11 +272,17 @@ def identify_input_gain(plant_cfg: dict[str, Any] | None = None, base_dir: Path 
     plant: +u_v and -u_v from rest, the steady load velocity over u, averaged over both signs
     (the rod side makes them differ). The solenoid force goes as i|i|, so the secant gain grows
     with |u|; 1.5 V is the STA's largest command on the paper's step (k1 sqrt(0.1 m) = 1.49 V).
+    A leg ends early, on the velocity it has then, when the load comes within 10 mm of a stroke
+    end: a fast plant (the interval box's upper a7) would otherwise be stopped by the end stop
+    and read as half its gain.
     """
     gains = []
     for sign in (1.0, -1.0):
         plant = make_plant(plant_cfg, base_dir)
+        stroke_m = plant.params.stroke
         for _ in range(round(seconds / dt_s)):
             plant.step(sign * u_v, dt_s)
+            if not 0.01 <= plant.position_m <= stroke_m - 0.01:
+                break
         gains.append(plant.velocity_mps / (sign * u_v))
     return 0.5 * (gains[0] + gains[1])
