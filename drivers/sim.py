@@ -5,17 +5,23 @@ between held (zero-order hold, as a DAC holds it). On the virtual clock "now" is
 period later; on the real clock it is the measured elapsed time. The configured input-channel
 disturbance (the paper's 0.1 sin(4 pi t) V) is added to whatever the valve receives while it
 is enabled; disabled, the amplifier is off and the spool springs centre.
+
+As a sensor it can read like a real transmitter (``[sensor]`` options, off by default):
+white noise of ``noise_m`` standard deviation, then rounding to steps of ``quantum_m`` (a
+4-20 mA transmitter behind a 16-bit input reads in steps of ~11 um over 0.3 m).
 """
 
 from __future__ import annotations
 
 import math
+import random
 import time
 from typing import Any, ClassVar
 
 from ehss_rt.drivers.base import OK, Driver, PositionSample
 
 from ehss_rt.plant import make_plant
+from ehss_rt.schema import Key
 
 
 class PlantSimulator:
@@ -48,10 +54,19 @@ class PlantSimulator:
 
 
 class SimPlant(Driver):
-    OPTIONS: ClassVar[dict[str, Any]] = {}
+    OPTIONS: ClassVar[dict[str, Any]] = {
+        "noise_m": Key(float, 0.0, "sensor noise, standard deviation (0 = none)", "m", min=0.0,
+                       max=0.01),
+        "quantum_m": Key(float, 0.0, "sensor resolution: readings round to this step (0 = none)",
+                         "m", min=0.0, max=0.01),
+        "noise_seed": Key(int, 0, "seed of the sensor noise"),
+    }
 
     def __init__(self, options: dict[str, Any], cfg: dict[str, Any]) -> None:
         self.sim = PlantSimulator(cfg)
+        self.noise_m = float(options.get("noise_m", 0.0))
+        self.quantum_m = float(options.get("quantum_m", 0.0))
+        self._gauss = random.Random(int(options.get("noise_seed", 0))).gauss
         self.virtual = cfg["loop"]["clock"] == "virtual"
         self.period_s = 1.0 / cfg["loop"]["rate_hz"]
         self.sample = PositionSample()
@@ -78,7 +93,12 @@ class SimPlant(Driver):
         sample = self.sample
         # On the virtual clock the sample is stamped with simulated time, like the loop's.
         stamp_ns = round(self.sim.t_s * 1e9) if self.virtual else now_ns
-        sample.set(self.sim.plant.position_m, stamp_ns, OK, "")
+        position = self.sim.plant.position_m
+        if self.noise_m > 0.0:
+            position += self._gauss(0.0, self.noise_m)
+        if self.quantum_m > 0.0:
+            position = round(position / self.quantum_m) * self.quantum_m
+        sample.set(position, stamp_ns, OK, "")
         sample.velocity_mps = self.sim.plant.velocity_mps
         return sample
 

@@ -1,4 +1,4 @@
-"""``ehss-rt``: run, dry-run, report, latency, model, plant-server, faults."""
+"""``ehss-rt``: run, dry-run, report, latency, model, plant-server, identify, faults."""
 
 from __future__ import annotations
 
@@ -75,14 +75,28 @@ def build_parser() -> argparse.ArgumentParser:
     srv.add_argument("--received", metavar="CSV", help="log every valve write received")
     srv.add_argument("--fault", metavar="KIND@T", help="misbehave from time T s")
     srv.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    idn = sub.add_parser("identify", help="b0 from an open-loop test (+u, rest, -u), "
-                                          "limits live")
-    idn.add_argument("config", nargs="?")
-    idn.add_argument("--volts", type=float, default=1.5, help="open-loop command [V]")
-    idn.add_argument("--hold", type=float, default=2.0, help="seconds at each sign")
+    idn = sub.add_parser("identify", help="the rig's own plant from open-loop tests, limits "
+                                          "live: a plant parameter file")
+    idn.add_argument("config", nargs="?", help="what to run the tests on (default: the bench)")
+    idn.add_argument("--schedule", default="default", metavar="NAME|FILE",
+                     help="default | paper | a schedule TOML file")
+    idn.add_argument("--dry-run", action="store_true",
+                     help="show the plan and the predicted travel; move nothing")
+    idn.add_argument("--from", dest="recordings", nargs="+", metavar="REC",
+                     help="fit these open-loop recordings; run nothing")
+    idn.add_argument("--out", metavar="FILE", help="the identified plant file (TOML)")
+    idn.add_argument("--prior", metavar="FILE",
+                     help="parameter file to start from (default: the config's plant.parameters)")
+    idn.add_argument("--fit", metavar="NAMES", help="comma-separated parameters to fit "
+                     "(default: beta,omega,b_l,i_fs,tau)")
+    idn.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
+                     help="search box of a fitted parameter, plant units (repeatable)")
+    idn.add_argument("--holdout", metavar="NAMES",
+                     help="comma-separated tests to predict, not fit (default: the schedule's)")
+    idn.add_argument("--record-dir", metavar="DIR", help="where the test recordings go")
+    idn.add_argument("--no-plot", action="store_true")
     idn.add_argument("--clock", choices=("real", "virtual"))
     idn.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    idn.add_argument("--record", metavar="PATH")
     idn.add_argument("--json", action="store_true")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
@@ -143,8 +157,9 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
 
 
 class _hil_server:  # noqa: N801 - used as a context manager, reads like a function
-    def __init__(self, cfg: dict[str, Any]) -> None:
+    def __init__(self, cfg: dict[str, Any], extra: list[str] | None = None) -> None:
         self.cfg = cfg
+        self.extra = extra  # more plant-server arguments
         self.server: Any = None
 
     def __enter__(self) -> dict[str, Any]:
@@ -152,7 +167,7 @@ class _hil_server:  # noqa: N801 - used as a context manager, reads like a funct
             return self.cfg
         from ehss_rt.hil.launch import start_server
 
-        self.server, cfg = start_server(self.cfg)
+        self.server, cfg = start_server(self.cfg, self.extra)
         return cfg
 
     def __exit__(self, *exc: object) -> None:
@@ -229,28 +244,40 @@ def _default_hil_config(protocol: str) -> str:
 
 
 def cmd_identify(args: argparse.Namespace) -> int:
-    sets = ([f"loop.clock={json.dumps(args.clock)}"] if args.clock else []) + list(args.set)
-    cfg = load_config(args.config, sets)
-    if not 0.0 < args.volts <= cfg["safety"]["u_max_v"]:
-        raise ConfigError(f"--volts {args.volts}: must be in (0, safety.u_max_v]")
-    from ehss_rt.identify import identify
-    from ehss_rt.runner import default_recording_path
+    from ehss_rt.identify import format_result, identify_plant, parse_bounds
 
-    record = Path(args.record or default_recording_path(
-        {**cfg, "controller": {**cfg["controller"], "kind": "identify"}}))
-    record.parent.mkdir(parents=True, exist_ok=True)
-    with _hil_server(cfg) as cfg_live:
-        out = identify(cfg_live, args.volts, args.hold, record)
+    # An injected test disturbance is a closed-loop scenario, not part of the plant: off on the
+    # simulated plant and in a HIL server's plant (a --set can turn it back on).
+    sets = ["disturbance.kind=none"] + (
+        [f"loop.clock={json.dumps(args.clock)}"] if args.clock else []) + list(args.set)
+    cfg = load_config(args.config, sets)
+    bounds = parse_bounds(args.bound)
+    kwargs: dict[str, Any] = {
+        "schedule": args.schedule, "recordings": args.recordings, "out": args.out,
+        "prior_file": args.prior, "bounds": bounds, "record_dir": args.record_dir,
+        "fit_names": [n.strip() for n in args.fit.split(",") if n.strip()] if args.fit
+        else None,
+        "holdout": [n.strip() for n in args.holdout.split(",") if n.strip()]
+        if args.holdout is not None else None,
+        "plot": not args.no_plot,
+    }
+    if args.recordings or args.dry_run:
+        out = identify_plant(cfg, dry_run=args.dry_run, **kwargs)
+    else:
+        # Refuse a bad schedule or bound before a HIL server even starts.
+        identify_plant(cfg, dry_run=True, **kwargs)
+        with _hil_server(cfg, ["--set", "disturbance.kind=none"]) as cfg_live:
+            out = identify_plant(cfg_live, **kwargs)
     if args.json:
         _print_json(out)
-    elif out["b0_mps_per_v"] is None:
-        print(f"ehss-rt identify: no result ({out['trip'] or 'the command never held'})")
+    elif out.get("dry_run"):
+        print(out["plan_text"])
+    elif out.get("trip"):
+        print(f"ehss-rt identify: stopped: {out['trip']['kind']}: {out['trip']['detail']} "
+              f"(recordings in {out.get('record_dir')})")
     else:
-        print(f"ehss-rt identify: +{args.volts} V -> {out.get('velocity_plus_mps', 0):.5f} m/s, "
-              f"-{args.volts} V -> {out.get('velocity_minus_mps', 0):.5f} m/s\n"
-              f"  b0 = {out['b0_mps_per_v']:.5f} m/s/V: set controller.do.b0 = "
-              f"{out['b0_mps_per_v']:.5f} in the rig config")
-    return int(out["trip"]["exit_code"]) if out["trip"] else 0
+        print(format_result(out))
+    return int(out["trip"]["exit_code"]) if out.get("trip") else 0
 
 
 def cmd_faults(args: argparse.Namespace) -> int:

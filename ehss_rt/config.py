@@ -55,8 +55,12 @@ PLANT = {
     "substeps": Key(int, 4, "RK4 substeps per control period", min=1, max=1000),
     "initial_position_m": Key(float, 0.05, "load position at start", "m", min=0.0, max=0.3),
     "initial_p2_fraction": Key(float, 0.5, "p2 at start as a fraction of p_s", min=0.0, max=1.0),
-    "i_fs_a": _pos("amplifier full-scale coil current at 10 V", 0.2, "A", max=5.0),
-    "tau_s": _pos("amplifier current-loop lag", 0.01, "s", max=1.0),
+    # Absent: the parameter file's i_fs and tau (an identified plant file carries its own).
+    "i_fs_a": Key(float, None, "amplifier full-scale coil current at 10 V (default: the "
+                  "parameter file's i_fs)", "A", min=0.0, min_exclusive=True, max=5.0,
+                  optional=True),
+    "tau_s": Key(float, None, "amplifier current-loop lag (default: the parameter file's tau)",
+                 "s", min=0.0, min_exclusive=True, max=1.0, optional=True),
     "coefficients": Key(str, "mid", "interval model a_i: mid | random | corner:xxxxxx"),
     "seed": Key(int, 0, "seed for coefficients = random"),
 }
@@ -302,6 +306,16 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
     except FileNotFoundError:
         raise ConfigError(f"plant.parameters: file not found: {cfg['plant']['parameters']}"
                           ) from None
+    plant = cfg["plant"]
+    if plant["i_fs_a"] is None or plant["tau_s"] is None:
+        from ehss_rt.plant import load_params
+
+        try:
+            params = load_params(plant["parameters"], base)
+        except ValueError as exc:
+            raise ConfigError(f"plant.parameters: {str(exc).splitlines()[0]}") from None
+        plant["i_fs_a"] = params.i_fs if plant["i_fs_a"] is None else plant["i_fs_a"]
+        plant["tau_s"] = params.tau if plant["tau_s"] is None else plant["tau_s"]
     ref = cfg["reference"]
     if ref["kind"] == "csv" and not ref["file"]:
         raise ConfigError("reference.file: a CSV profile needs a file")

@@ -81,11 +81,14 @@ def make_drivers(cfg: dict[str, Any]) -> tuple[Any, Any]:
 
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
         work_injector: Any = None, wrap_drivers: Any = None,
-        controller: Any = None, stop_baseline: int = 0) -> RunResult:
+        controller: Any = None, stop_baseline: int = 0,
+        header_extra: dict[str, Any] | None = None) -> RunResult:
     """Run one configured experiment. ``wrap_drivers(sensor, valve) -> (sensor, valve)`` lets
     fault injection sit between the loop and the drivers; ``controller`` replaces the
-    configured law (identification runs an open-loop profile). Operator stops counted
-    before ``stop_baseline`` belong to an earlier run in this process (the fault matrix)."""
+    configured law (identification runs an open-loop profile; a law with
+    ``bind_supervisor`` gets the supervisor, to end its run with a controlled stop), and
+    ``header_extra`` goes into the recording's header. Operator stops counted before
+    ``stop_baseline`` belong to an earlier run in this process (the fault matrix)."""
     from ehss_rt.control import make_controller
 
     loop_cfg = cfg["loop"]
@@ -93,6 +96,12 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     controller_cfg = cfg["controller"]
     if controller is None and controller_cfg["kind"] == "sta_do" and (
             controller_cfg["do"]["b0"] is None):
+        if cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]:
+            # On hardware the configured plant model is not the rig: never take b0 from it.
+            raise ConfigError(
+                f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} "
+                "is hardware: run `ehss-rt identify CONFIG` on the rig and set "
+                "controller.do.b0 from its result")
         from ehss_rt.plant import identify_input_gain
 
         try:
@@ -110,6 +119,9 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
     supervisor = Supervisor(cfg["safety"], dt_s, valve, hold_valve=dry_run)
+    bind = getattr(controller, "bind_supervisor", None)
+    if bind is not None:
+        bind(supervisor)
     clock = rt.VirtualClock() if loop_cfg["clock"] == "virtual" else rt.RealClock(
         int(loop_cfg["spin_us"] * 1000))
 
@@ -137,6 +149,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
         "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
         "controller_resolved": controller_cfg,
+        **(header_extra or {}),
     }
     rt_status = rt.RtStatus()
     stats: LoopStats

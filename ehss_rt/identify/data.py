@@ -1,0 +1,95 @@
+"""Open-loop test recordings -> the segments the fit uses; bad recordings refused.
+
+A recording of ``ehss-rt identify`` carries ``identify_test`` in its header and the law's
+phase in the ``s`` column (see :mod:`ehss_rt.control.open_loop`). The segment runs from the
+first excitation cycle to the end of the coast; the start position is the mean over the last
+0.1 s of the rest before it, the noise level the scatter over that rest.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ehss_rt.control.open_loop import COAST, EXCITE, FAILED, REST, STOPPED
+from ehss_rt.identify.fit import TestData
+from ehss_rt.recorder import read_recording
+from ehss_rt.safety import RUNNING, STOPPING, TRIPPED
+from ehss_rt.schema import ConfigError
+
+MIN_SEGMENT_S = 0.3  # shorter than the slowest lag it should show, and nothing is learnt
+MIN_TRAVEL_M = 0.5e-3
+NOISE_FLOOR_M = 1e-7
+
+
+def load_test(path: str | Path, use: str | None = None) -> TestData:
+    """Raises ConfigError (one line, naming the file) for a recording that cannot be fitted."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: recording not found")
+    try:
+        header, data = read_recording(path)
+    except (OSError, ValueError, KeyError) as exc:
+        raise ConfigError(f"{path}: not a recording ({exc})") from None
+    info = header.get("identify_test")
+    kind = (header.get("controller_resolved") or {}).get("kind")
+    if not isinstance(info, dict) or kind != "open_loop":
+        raise ConfigError(f"{path}: not an open-loop identification recording (controller "
+                          f"{kind!r}); record one with `ehss-rt identify CONFIG`")
+    cols = {n: data[:, i] for i, n in enumerate(header["columns"])}
+    if len(data) == 0:
+        raise ConfigError(f"{path}: too short (no rows)")
+    state = cols["state"]
+    if np.any(state == TRIPPED):
+        k = int(np.flatnonzero(state == TRIPPED)[0])
+        raise ConfigError(f"{path}: the run tripped at t = {cols['t_s'][k]:.3f} s (a limit was "
+                          f"hit, position {cols['position_m'][k]:.4f} m); not fitted")
+    phase = cols["s"]
+    live = (state == RUNNING) | (state == STOPPING)
+    if np.any(live & (phase == FAILED)):
+        raise ConfigError(f"{path}: the load never reached the test's start position")
+    seg = np.flatnonzero(live & ((phase == EXCITE) | (phase == COAST) | (phase == STOPPED)))
+    rest = np.flatnonzero(live & (phase == REST))
+    rate = float(header.get("rate_hz", 1000.0))
+    dt = 1.0 / rate
+    if len(seg) * dt < MIN_SEGMENT_S or len(rest) < 5:
+        raise ConfigError(f"{path}: too short ({len(seg) * dt:.3f} s of excitation and coast, "
+                          f"at least {MIN_SEGMENT_S} s and a rest before it needed)")
+    k0, k1 = int(seg[0]), int(seg[-1]) + 1
+    if np.any(np.diff(seg) != 1):
+        raise ConfigError(f"{path}: the excitation is not one contiguous segment")
+    cfg = header.get("config", {})
+    safety = cfg.get("safety", {})
+    u_max = float(safety.get("u_max_v", 10.0))
+    u_cmd, u_out = cols["u_cmd_v"][k0:k1], cols["u_out_v"][k0:k1]
+    clamped = np.abs(u_cmd) > u_max + 1e-12
+    if np.any(clamped) or np.any(np.abs(u_cmd - u_out) > 1e-9):
+        raise ConfigError(f"{path}: saturated: the command was clamped or slew-limited "
+                          f"({int(np.count_nonzero(np.abs(u_cmd - u_out) > 1e-9))} samples)")
+    x = cols["position_m"][k0:k1].copy()
+    status = cols["sensor_status"][k0:k1]
+    if np.any(status != 0) or not np.all(np.isfinite(x)):
+        raise ConfigError(f"{path}: the sensor was not healthy through the test")
+    stroke = float((cfg.get("plant") or {}).get("stroke", math.nan))
+    lo = float(safety.get("position_min_m", 0.0))
+    hi = float(safety.get("position_max_m", stroke if math.isfinite(stroke) else 1e9))
+    if np.any(x <= lo) or np.any(x >= hi):
+        raise ConfigError(f"{path}: the load reached a soft limit ({lo}..{hi} m); not fitted")
+    span = float(np.ptp(x))
+    if span < MIN_TRAVEL_M:
+        raise ConfigError(f"{path}: the load hardly moved ({span * 1000:.3f} mm); the sensor "
+                          "saturated or the valve did not respond")
+    tail = rest[-max(5, round(0.1 * rate)):]
+    xr = cols["position_m"][tail]
+    x0 = float(np.mean(xr))
+    values = np.unique(cols["position_m"][rest])
+    steps = np.diff(values)
+    quantum = float(np.min(steps)) if len(steps) else 0.0
+    resid = xr - np.polyval(np.polyfit(np.arange(len(xr)), xr, 1), np.arange(len(xr)))
+    noise = max(float(np.std(resid)), quantum / math.sqrt(12.0), NOISE_FLOOR_M)
+    return TestData(name=str(info.get("name", path.stem)), dt_s=dt,
+                    u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
+                    noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
+                    meta=dict(info))

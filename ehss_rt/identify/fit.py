@@ -1,0 +1,305 @@
+"""The fit: the full plant's uncertain parameters to recorded open-loop tests.
+
+Each test is simulated from its recorded start (the load at rest at the position measured just
+before the excitation) with the recorded command held between samples, exactly as the valve
+held it, and compared with the recorded position sample by sample. The parameters are fitted in
+log space (a relative step means the same for 1e7 Pa and 1e-2 s) with
+``scipy.optimize.least_squares``: bounded (trf), scaled (``x_scale``), with a robust loss
+(soft L1 beyond three noise standard deviations: one bad sample does not pull the fit).
+
+Residuals are in units of the sensor's noise standard deviation (measured on the rest before
+each test, floored at the quantisation step / sqrt(12)), so with a right model the reduced
+cost is about 1 and the standard errors from the Jacobian, s^2 (J^T J)^-1, are honest.
+
+Each fitted parameter also carries a weak prior row, (theta - theta_prior) / 1 (a factor e):
+parameters the data determine do not feel it; a combination the data cannot split (the valve's
+flow gain goes as i_fs^2 * c_d * omega, so i_fs and omega only enter as that product) stays
+near the prior instead of wandering along the valley, and its posterior standard error stays
+near the prior's: the report flags it as not identifiable.
+
+Nuisance per test: the chamber pressure level at rest. With the spool centred both chambers
+are shut; the force balance A_a p1 = A_b p2 fixes their ratio, not their level, which the
+previous motion left behind. Each test fits its own p2 fraction of p_s.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ehss_rt.plant.full import FullPlant
+from ehss_rt.plant.params import PlantParams
+
+#: Fitted by default: effective bulk modulus, port width (orifice area gradient), load
+#: viscous friction, the amplifier's full-scale current and its lag.
+DEFAULT_FIT = ("beta", "omega", "b_l", "i_fs", "tau")
+
+#: Default bounds, as factors of the prior value (the box the fit may search).
+DEFAULT_BOUND_FACTOR = 10.0
+
+#: Prior standard deviation in log space (a factor e either way): weak on purpose.
+PRIOR_SIGMA_LOG = 1.0
+
+#: The RK4 step used by the fit's simulation: the plant's own default substep is 0.25 ms; at
+#: 1 ms the load position differs by ~1e-10 m over a 20 s pulse (see plant/full.py), far
+#: below any transmitter's resolution, and the fit runs 3.4x faster.
+FIT_STEP_S = 1e-3
+
+#: p2 at rest as a fraction of p_s: the search box (a chamber at 0 or p_s is not at rest).
+P2_BOUNDS = (0.05, 0.95)
+
+#: Loss: soft L1 beyond this many noise standard deviations.
+ROBUST_F_SCALE = 3.0
+
+#: A fitted parameter is identifiable when the data shrink its prior variance at least this
+#: much and no other parameter is correlated with it beyond CORR_LIMIT.
+IDENT_SHRINK = 100.0
+CORR_LIMIT = 0.95
+
+
+@dataclass
+class TestData:
+    """One open-loop test, from the first cycle of its excitation to its end."""
+
+    name: str
+    dt_s: float
+    u_v: np.ndarray  # command the valve held from sample k to k+1
+    position_m: np.ndarray  # measured at sample k
+    x0_m: float  # rest position before the excitation (mean over the rest)
+    noise_m: float  # noise standard deviation at rest (floored)
+    use: str = "fit"  # "fit" | "holdout"
+    source: str = ""
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.u_v)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        return np.arange(self.n) * self.dt_s
+
+
+@dataclass(frozen=True)
+class FitSpec:
+    names: tuple[str, ...] = DEFAULT_FIT
+    bounds: dict[str, tuple[float, float]] = field(default_factory=dict)  # absolute, plant units
+    front_end: str = "amplifier"
+    fit_p2: bool = True
+    max_nfev: int = 60
+
+
+def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
+             front_end: str = "amplifier") -> np.ndarray:
+    """The model's load position at every sample of ``test``, from rest at its start."""
+    dt = test.dt_s
+    substeps = max(1, math.ceil(dt / FIT_STEP_S - 1e-9))
+    x0 = min(max(test.x0_m, 0.0), params.stroke)
+    plant = FullPlant(params, front_end=front_end, substeps=substeps, nominal_dt_s=dt,
+                      initial_position_m=x0, initial_p2_fraction=p2_fraction,
+                      i_fs_a=params.i_fs, tau_s=params.tau)
+    out = [0.0] * test.n
+    step = plant.step
+    for k, u in enumerate(test.u_v.tolist()):
+        out[k] = plant.position_m
+        step(u, dt)
+    return np.asarray(out)
+
+
+class Problem:
+    """theta = [log(p / p_prior) for each fitted p] + [p2 fraction of each test]."""
+
+    def __init__(self, prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
+                 progress: Callable[[str], None] | None = None) -> None:
+        self.prior = prior
+        self.tests = list(tests)
+        self.spec = spec
+        self.names = spec.names
+        self.progress = progress
+        values = prior.as_dict()
+        self.p0 = np.array([values[n] for n in self.names])
+        lo, hi = [], []
+        for name, p in zip(self.names, self.p0, strict=True):
+            b_lo, b_hi = spec.bounds.get(name, (p / DEFAULT_BOUND_FACTOR,
+                                                p * DEFAULT_BOUND_FACTOR))
+            lo.append(math.log(b_lo / p))
+            hi.append(math.log(b_hi / p))
+        n_p2 = len(self.tests) if spec.fit_p2 else 0
+        self.n_global = len(self.names)
+        self.lower = np.array(lo + [P2_BOUNDS[0]] * n_p2)
+        self.upper = np.array(hi + [P2_BOUNDS[1]] * n_p2)
+        self.sizes = [t.n for t in self.tests]
+        self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
+        self.evaluations = 0
+
+    def start(self) -> np.ndarray:
+        theta = np.zeros(self.n_global)
+        if self.spec.fit_p2:
+            theta = np.concatenate([theta, [0.5] * len(self.tests)])
+        return np.clip(theta, self.lower, self.upper)
+
+    def params_at(self, theta: np.ndarray) -> PlantParams:
+        values = self.p0 * np.exp(theta[: self.n_global])
+        return replace(self.prior, **{n: float(v) for n, v in zip(self.names, values,
+                                                                   strict=True)})
+
+    def p2_at(self, theta: np.ndarray, j: int) -> float:
+        return float(theta[self.n_global + j]) if self.spec.fit_p2 else 0.5
+
+    def test_residual(self, params: PlantParams, j: int, p2: float) -> np.ndarray:
+        t = self.tests[j]
+        sim = simulate(params, t, p2, self.spec.front_end)
+        return (sim - t.position_m) / t.noise_m
+
+    def residuals(self, theta: np.ndarray) -> np.ndarray:
+        self.evaluations += 1
+        params = self.params_at(theta)
+        data = [self.test_residual(params, j, self.p2_at(theta, j))
+                for j in range(len(self.tests))]
+        prior_rows = theta[: self.n_global] / PRIOR_SIGMA_LOG
+        return np.concatenate(data + [prior_rows])
+
+    def jacobian(self, theta: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
+        """Forward differences; a test's own p2 moves only that test's rows."""
+        if base is None:
+            base = self.residuals(theta)
+        m = len(base)
+        n_tests = len(self.tests)
+        jac = np.zeros((m, len(theta)))
+        h = 1e-4
+        for i in range(self.n_global):
+            step = h if theta[i] + h <= self.upper[i] else -h
+            th = theta.copy()
+            th[i] += step
+            jac[:, i] = (self.residuals(th) - base) / step
+        if self.spec.fit_p2:
+            params = self.params_at(theta)
+            for j in range(n_tests):
+                i = self.n_global + j
+                step = 1e-4 if theta[i] + 1e-4 <= self.upper[i] else -1e-4
+                rows = slice(self.offsets[j], self.offsets[j + 1])
+                jac[rows, i] = (self.test_residual(params, j, self.p2_at(theta, j) + step)
+                                - base[rows]) / step
+        if self.progress is not None:
+            self.progress(f"fit: {self.evaluations} model evaluations, cost "
+                          f"{0.5 * float(base @ base):.4g}")
+        return jac
+
+
+@dataclass
+class FitResult:
+    params: PlantParams
+    names: tuple[str, ...]
+    values: dict[str, float]
+    stderr: dict[str, float]  # plant units; inf where the data say nothing
+    identifiable: dict[str, bool]
+    correlation: np.ndarray
+    worst_pair: tuple[str, str, float] | None
+    p2_fractions: list[float]
+    cost: float
+    reduced_chi2: float
+    nfev: int
+    status: int
+    message: str
+    wall_s: float
+    combinations: dict[str, dict[str, float]]
+
+
+def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
+        progress: Callable[[str], None] | None = None) -> FitResult:
+    from scipy.optimize import least_squares
+
+    used = [t for t in tests if t.use == "fit"]
+    if not used:
+        raise ValueError("no test is marked for fitting")
+    prob = Problem(prior, used, spec, progress)
+    t0 = time.perf_counter()
+    cache: dict[bytes, np.ndarray] = {}
+
+    def fun(theta: np.ndarray) -> np.ndarray:
+        r = prob.residuals(theta)
+        cache.clear()
+        cache[theta.tobytes()] = r
+        return r
+
+    def jac(theta: np.ndarray) -> np.ndarray:
+        return prob.jacobian(theta, cache.get(theta.tobytes()))
+
+    x_scale = np.concatenate([np.full(prob.n_global, 0.3),
+                              np.full(len(theta := prob.start()) - prob.n_global, 0.2)])
+    res = least_squares(fun, theta, jac=jac, bounds=(prob.lower, prob.upper), method="trf",
+                        x_scale=x_scale, loss="soft_l1", f_scale=ROBUST_F_SCALE,
+                        max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-6, gtol=1e-8)
+    wall = time.perf_counter() - t0
+    theta = res.x
+    r = prob.residuals(theta)
+    jmat = prob.jacobian(theta, r)
+    m_data = int(prob.offsets[-1])
+    dof = max(1, m_data - len(theta))
+    chi2 = float(r[:m_data] @ r[:m_data]) / dof
+    jtj = jmat.T @ jmat
+    try:
+        cov = np.linalg.inv(jtj) * max(chi2, 1e-12)
+    except np.linalg.LinAlgError:
+        cov = np.linalg.pinv(jtj) * max(chi2, 1e-12)
+    var = np.clip(np.diag(cov), 0.0, None)
+    sd = np.sqrt(var)
+    corr = cov / np.outer(np.where(sd > 0, sd, 1.0), np.where(sd > 0, sd, 1.0))
+    g = prob.n_global
+    corr_g = corr[:g, :g]
+    params = prob.params_at(theta)
+    values = {n: getattr(params, n) for n in prob.names}
+    worst: tuple[str, str, float] | None = None
+    for a in range(g):
+        for b in range(a + 1, g):
+            c = float(corr_g[a, b])
+            if worst is None or abs(c) > abs(worst[2]):
+                worst = (prob.names[a], prob.names[b], c)
+    # Data-only information tells what the prior rows alone would not.
+    stderr, ident = {}, {}
+    prior_var = PRIOR_SIGMA_LOG ** 2
+    for i, n in enumerate(prob.names):
+        stderr[n] = float(values[n] * sd[i])  # d p = p d(log p)
+        shrink = prior_var / max(float(var[i]), 1e-300)
+        strongly = any(abs(corr_g[i, j]) > CORR_LIMIT for j in range(g) if j != i)
+        ident[n] = bool(shrink >= IDENT_SHRINK and not strongly)
+    combos = _combinations(prob.names, theta[:g], cov[:g, :g], prob.p0)
+    return FitResult(
+        params=params, names=prob.names, values=values, stderr=stderr, identifiable=ident,
+        correlation=corr_g, worst_pair=worst,
+        p2_fractions=[prob.p2_at(theta, j) for j in range(len(used))],
+        cost=float(res.cost), reduced_chi2=chi2, nfev=prob.evaluations, status=int(res.status),
+        message=str(res.message), wall_s=wall, combinations=combos)
+
+
+def _combinations(names: Sequence[str], theta: np.ndarray, cov: np.ndarray,
+                  p0: np.ndarray) -> dict[str, dict[str, float]]:
+    """The valve's flow gain i_fs^2 * omega (with c_d, rho carried): what the data fix when
+    i_fs and omega cannot be told apart."""
+    out: dict[str, dict[str, float]] = {}
+    if "i_fs" in names and "omega" in names:
+        w = np.zeros(len(names))
+        w[list(names).index("i_fs")] = 2.0
+        w[list(names).index("omega")] = 1.0
+        log_v = float(w @ (theta + np.log(p0)))
+        sd = math.sqrt(max(float(w @ cov @ w), 0.0))
+        value = math.exp(log_v)
+        out["i_fs^2*omega"] = {"value": value, "stderr": value * sd, "unit": "A^2 m"}
+    return out
+
+
+def nrmse(test: TestData, sim: np.ndarray) -> float:
+    """RMS error over the range of the measured position (the test's travel)."""
+    span = float(np.ptp(test.position_m))
+    return float(np.sqrt(np.mean((sim - test.position_m) ** 2)) / max(span, 1e-9))
+
+
+def vaf(test: TestData, sim: np.ndarray) -> float:
+    """Variance accounted for, % (of the measured position's variance)."""
+    var = float(np.var(test.position_m))
+    return float(100.0 * (1.0 - np.var(test.position_m - sim) / var)) if var > 0 else math.nan
