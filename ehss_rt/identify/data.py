@@ -84,7 +84,9 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     tail = rest[-max(5, round(0.1 * rate)):]
     xr = cols["position_m"][tail]
     x0 = float(np.mean(xr))
-    values = np.unique(cols["position_m"][rest])
+    # The sensor's step: the smallest change seen anywhere in the run (a quantised transmitter
+    # shows it; a resting load on one code shows no scatter at all).
+    values = np.unique(cols["position_m"][live])
     steps = np.diff(values)
     quantum = float(np.min(steps)) if len(steps) else 0.0
     resid = xr - np.polyval(np.polyfit(np.arange(len(xr)), xr, 1), np.arange(len(xr)))

@@ -91,7 +91,7 @@ class FitSpec:
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)  # absolute, plant units
     front_end: str = "amplifier"
     fit_p2: bool = True
-    max_nfev: int = 60
+    max_nfev: int = 100
 
 
 def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
@@ -232,11 +232,27 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
 
     x_scale = np.concatenate([np.full(prob.n_global, 0.3),
                               np.full(len(theta := prob.start()) - prob.n_global, 0.2)])
-    res = least_squares(fun, theta, jac=jac, bounds=(prob.lower, prob.upper), method="trf",
-                        x_scale=x_scale, loss="soft_l1", f_scale=ROBUST_F_SCALE,
-                        max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-6, gtol=1e-8)
+    res = None
+    for _ in range(2):
+        res = least_squares(fun, theta, jac=jac, bounds=(prob.lower, prob.upper), method="trf",
+                            x_scale=x_scale, loss="soft_l1", f_scale=ROBUST_F_SCALE,
+                            max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-6, gtol=1e-8)
+        theta = res.x
+        # Second pass: each test weighted by its own residual scale (robust: 1.4826 MAD), not
+        # the noise at rest alone. On a rig or through a HIL link the error that is left
+        # includes timing (a sample's age times the speed), which a load at rest never shows.
+        r = prob.residuals(theta)
+        changed = False
+        for j, t in enumerate(prob.tests):
+            rows = r[prob.offsets[j]: prob.offsets[j + 1]] * t.noise_m
+            scale = 1.4826 * float(np.median(np.abs(rows - np.median(rows))))
+            if scale > 2.0 * t.noise_m:
+                t.noise_m = scale
+                changed = True
+        if not changed:
+            break
+    assert res is not None
     wall = time.perf_counter() - t0
-    theta = res.x
     r = prob.residuals(theta)
     jmat = prob.jacobian(theta, r)
     m_data = int(prob.offsets[-1])
