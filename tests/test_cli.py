@@ -93,18 +93,3 @@ def test_structured_log_goes_to_stderr_not_stdout(cli, tmp_path: Path):
     assert "event='run.start'" in proc.stderr and "event='run.end'" in proc.stderr
 
 
-def test_identify_finds_the_plants_input_gain(cli):
-    from ehss_rt.plant import identify_input_gain
-
-    out = json.loads(cli("identify", "--clock", "virtual", "--json", check=True).stdout)
-    assert out["trip"] is None
-    assert out["velocity_plus_mps"] > 0 > out["velocity_minus_mps"]
-    # the same open-loop test done on the model directly (no disturbance, no loop)
-    assert abs(out["b0_mps_per_v"] / identify_input_gain({}) - 1.0) < 0.1
-
-
-def test_identify_stops_at_the_limits(cli):
-    proc = cli("identify", "--clock", "virtual", "--volts", "10", "--hold", "5", "--json")
-    out = json.loads(proc.stdout)
-    assert out["trip"] is not None and out["b0_mps_per_v"] is None
-    assert proc.returncode == out["trip"]["exit_code"] != 0

@@ -1,0 +1,127 @@
+"""Identification on the simulated plant (virtual clock), parameters moved inside the box, the
+sensor quantised and noisy like a transmitter: the fit must recover the truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehss_rt.plant import load_params
+from ehss_rt.recorder import read_recording
+from ehss_rt.safety import TRIPPED
+
+from identify_helpers import TRANSMITTER, check_recovered, write_perturbed
+
+# A corner of a +-50 % box around the shipped values (the fit's own box is x10 either way).
+CORNER = {"beta": 1.5, "omega": 0.5, "b_l": 1.5, "i_fs": 1.5, "tau": 0.5}
+INSIDE = {"beta": 0.8, "omega": 1.2, "b_l": 0.7, "i_fs": 0.9, "tau": 1.3}
+
+
+@pytest.fixture(scope="module")
+def corner(tmp_path_factory: pytest.TempPathFactory):
+    from conftest import run_cli
+
+    d = tmp_path_factory.mktemp("corner")
+    truth = write_perturbed(d / "truth.toml", CORNER)
+    proc = run_cli("identify", "--clock", "virtual", "--json", "--out", "id.toml",
+                   "--record-dir", "rec", "--set", "plant.parameters=truth.toml",
+                   "--prior", "plant-paper.toml", *TRANSMITTER, cwd=d, check=True,
+                   timeout=400)
+    return d, truth, json.loads(proc.stdout), proc.stderr
+
+
+def test_corner_parameters_recovered_within_5_percent(corner) -> None:
+    _, truth, out, _ = corner
+    check_recovered(out, truth)
+
+
+def test_held_out_tests_predicted_below_5_percent(corner) -> None:
+    out = corner[2]
+    held = {k: v for k, v in out["fit"].items() if v["used"] == "holdout"}
+    assert len(held) >= 2
+    for name, f in held.items():
+        assert f["nrmse"] < 0.05, (name, f)
+    assert all(f["nrmse"] < 0.05 for f in out["fit"].values())
+
+
+def test_progress_and_figures_reported(corner) -> None:
+    _, _, out, stderr = corner
+    assert "test 1/9" in stderr and "fit:" in stderr  # progress while it runs
+    assert out["tests_wall_s"] > 0 and out["fit_wall_s"] > 0
+    assert out["total_wall_s"] >= out["fit_wall_s"]
+    assert Path(corner[0] / "id.png").stat().st_size > 10_000
+    report = json.loads((corner[0] / "id.json").read_text())
+    assert report["parameters"]["beta"]["value"] == out["parameters"]["beta"]["value"]
+
+
+def test_plant_file_says_where_each_value_came_from(corner) -> None:
+    d, truth, out, _ = corner
+    text = (d / "id.toml").read_text()
+    loaded = load_params(str(d / "id.toml")).as_dict()
+    assert set(out["parameters"]) == set(loaded)
+    for name, value in loaded.items():
+        line = next(ln for ln in text.splitlines() if ln.startswith(f"{name} ="))
+        if name in ("beta", "omega", "b_l", "i_fs", "tau"):
+            assert "fitted:" in line and "+-" in line
+            assert value == pytest.approx(out["parameters"][name]["value"])
+        else:
+            assert "carried over from plant-paper.toml" in line
+            assert value == truth[name]
+
+
+def test_no_test_left_the_band_nor_tripped(corner) -> None:
+    d = corner[0]
+    recs = sorted((d / "rec").glob("*.ehrec"))
+    assert len(recs) == 9
+    for rec in recs:
+        header, data = read_recording(rec)
+        cols = {n: data[:, i] for i, n in enumerate(header["columns"])}
+        assert not np.any(cols["state"] == TRIPPED)
+        # from the rest on (the return starts wherever the load was): the stop band is the
+        # middle third, and the coast after the stop rule stays inside it too
+        test = (cols["state"] == 1) & (cols["s"] >= 1)
+        assert 0.1 < cols["position_m"][test].min() and cols["position_m"][test].max() < 0.2
+        assert cols["u_applied_v"][-1] == 0.0
+
+
+def test_model_and_bench_run_on_the_identified_plant(corner) -> None:
+    from conftest import run_cli
+
+    d = corner[0]
+    model = run_cli("model", "--set", "plant.parameters=id.toml", cwd=d, check=True)
+    assert "a1" in model.stdout and "a10" in model.stdout and "id.toml" in model.stdout
+    settle = {}
+    for name in ("truth.toml", "id.toml"):
+        proc = run_cli("run", "--clock", "virtual", "--json", "--no-plot", "--set",
+                       f"plant.parameters={name}", cwd=d, check=True)
+        settle[name] = json.loads(proc.stdout)["settling_time_s"]
+    assert settle["truth.toml"] is not None
+    assert abs(settle["id.toml"] / settle["truth.toml"] - 1.0) < 0.10, settle
+
+
+def test_inside_the_box_from_recordings_offline(tmp_path: Path) -> None:
+    """A second known set: the short schedule run on the plant, then `--from` fits its
+    recordings without running anything."""
+    from conftest import run_cli
+
+    from ehss_rt.config import load_config
+    from ehss_rt.identify.schedule import load_schedule
+    from ehss_rt.identify.session import run_schedule
+
+    truth = write_perturbed(tmp_path / "truth.toml", INSIDE)
+    cfg = load_config(None, ["loop.clock=virtual", "disturbance.kind=none",
+                             f"plant.parameters={tmp_path / 'truth.toml'}",
+                             *[a for a in TRANSMITTER if a != "--set"]])
+    sched = load_schedule(str(Path(__file__).with_name("hil-short.toml")), 0.3, cfg["safety"])
+    runs = run_schedule(cfg, sched, load_params(), tmp_path / "rec")
+    assert [r.trip for r in runs] == [None] * 5
+    recs = [r.recording for r in runs]
+    off = run_cli("identify", "--from", *recs, "--json", "--out", "b.toml", "--no-plot",
+                  cwd=tmp_path, check=True, timeout=400)
+    out = json.loads(off.stdout)
+    assert out["source"] == "recordings" and "tests_wall_s" not in out
+    check_recovered(out, truth)
+    assert out["fit"]["step+2"]["used"] == "holdout" and out["fit"]["step+2"]["nrmse"] < 0.05
