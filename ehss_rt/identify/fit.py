@@ -66,6 +66,8 @@ CORR_LIMIT = 0.95
 class TestData:
     """One open-loop test, from the first cycle of its excitation to its end."""
 
+    __test__ = False  # not a pytest class
+
     name: str
     dt_s: float
     u_v: np.ndarray  # command the valve held from sample k to k+1

@@ -72,7 +72,7 @@ def excitation_figures(test: TestData) -> dict[str, float]:
     """Section 3's two figures from a step recording.
 
     excitation delay: from the step until the position leaves its rest band (4 noise standard
-    deviations, at least 2 quantisation steps' worth of noise); time constant: from the step
+    deviations, at least 0.1 % of the test's travel); time constant: from the step
     until the load speed (a 20 ms central difference) reaches 63.2 % of its peak over the step.
     """
     x, dt = test.position_m, test.dt_s
@@ -80,7 +80,7 @@ def excitation_figures(test: TestData) -> dict[str, float]:
     if len(on) < 5:
         return {"excitation_delay_s": math.nan, "time_constant_s": math.nan}
     k_end = int(on[-1]) + 1
-    band = max(4.0 * test.noise_m, 2.0 * math.sqrt(12.0) * test.noise_m / 2.0)
+    band = max(4.0 * test.noise_m, 1e-3 * float(np.ptp(x)))
     moved = np.flatnonzero(np.abs(x[:k_end] - test.x0_m) > band)
     delay = float(moved[0] * dt) if len(moved) else math.nan
     w = max(1, round(0.01 / dt))

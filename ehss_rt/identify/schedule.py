@@ -52,6 +52,8 @@ _SETTING_KEYS = {"start_m", "band_m", "lookahead_s", "rest_s", "coast_s", "retur
 
 @dataclass(frozen=True)
 class TestSpec:
+    __test__ = False  # not a pytest class
+
     name: str
     kind: str
     amplitude_v: float
