@@ -60,6 +60,9 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     k0, k1 = int(seg[0]), int(seg[-1]) + 1
     if np.any(np.diff(seg) != 1):
         raise ConfigError(f"{path}: the excitation is not one contiguous segment")
+    t = cols["t_s"][k0:k1] - cols["t_s"][k0]
+    gaps = np.diff(t)
+    time_s = t.copy() if np.any(gaps > 1.5 * dt) else None  # skipped periods: real times
     cfg = header.get("config", {})
     safety = cfg.get("safety", {})
     u_max = float(safety.get("u_max_v", 10.0))
@@ -72,9 +75,8 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     status = cols["sensor_status"][k0:k1]
     if np.any(status != 0) or not np.all(np.isfinite(x)):
         raise ConfigError(f"{path}: the sensor was not healthy through the test")
-    stroke = float((cfg.get("plant") or {}).get("stroke", math.nan))
     lo = float(safety.get("position_min_m", 0.0))
-    hi = float(safety.get("position_max_m", stroke if math.isfinite(stroke) else 1e9))
+    hi = float(safety.get("position_max_m", math.inf))
     if np.any(x <= lo) or np.any(x >= hi):
         raise ConfigError(f"{path}: the load reached a soft limit ({lo}..{hi} m); not fitted")
     span = float(np.ptp(x))
@@ -94,4 +96,4 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     return TestData(name=str(info.get("name", path.stem)), dt_s=dt,
                     u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
                     noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
-                    meta=dict(info))
+                    meta=dict(info), time_s=time_s)

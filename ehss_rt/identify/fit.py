@@ -77,6 +77,9 @@ class TestData:
     use: str = "fit"  # "fit" | "holdout"
     source: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
+    # Sample times from the first one, where the loop skipped periods (a late wake-up on the
+    # rig): the valve held its command over the gap. None: every sample dt_s apart.
+    time_s: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -84,7 +87,13 @@ class TestData:
 
     @property
     def t_s(self) -> np.ndarray:
-        return np.arange(self.n) * self.dt_s
+        return self.time_s if self.time_s is not None else np.arange(self.n) * self.dt_s
+
+    def steps_s(self) -> list[float]:
+        """How long each sample's command was held."""
+        if self.time_s is None:
+            return [self.dt_s] * self.n
+        return np.append(np.diff(self.time_s), self.dt_s).tolist()
 
 
 @dataclass(frozen=True)
@@ -107,9 +116,9 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
                       i_fs_a=params.i_fs, tau_s=params.tau)
     out = [0.0] * test.n
     step = plant.step
-    for k, u in enumerate(test.u_v.tolist()):
+    for k, (u, h) in enumerate(zip(test.u_v.tolist(), test.steps_s(), strict=True)):
         out[k] = plant.position_m
-        step(u, dt)
+        step(u, h)
     return np.asarray(out)
 
 
