@@ -123,7 +123,10 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
 
 
 class Problem:
-    """theta = [log(p / p_prior) for each fitted p] + [p2 fraction of each test]."""
+    """theta = [log(p / p_prior) for each fitted p] + [p2 fraction of each test], except that
+    with both i_fs and omega fitted, omega's coordinate is the log of the flow gain
+    i_fs^2 omega: the data fix that one, and the search no longer crawls along the valley
+    where i_fs^2 omega is constant. ``A`` maps theta's global part to log(p / p_prior)."""
 
     def __init__(self, prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
                  progress: Callable[[str], None] | None = None) -> None:
@@ -141,7 +144,13 @@ class Problem:
             lo.append(math.log(b_lo / p))
             hi.append(math.log(b_hi / p))
         n_p2 = len(self.tests) if spec.fit_p2 else 0
-        self.n_global = len(self.names)
+        self.n_global = g = len(self.names)
+        self.orig_lower, self.orig_upper = np.array(lo), np.array(hi)
+        self.A = np.eye(g)
+        if "i_fs" in self.names and "omega" in self.names:
+            i, w = self.names.index("i_fs"), self.names.index("omega")
+            self.A[w, i] = -2.0  # log omega = log(i_fs^2 omega) - 2 log i_fs
+            lo[w], hi[w] = lo[w] + 2.0 * lo[i], hi[w] + 2.0 * hi[i]
         self.lower = np.array(lo + [P2_BOUNDS[0]] * n_p2)
         self.upper = np.array(hi + [P2_BOUNDS[1]] * n_p2)
         self.sizes = [t.n for t in self.tests]
@@ -154,8 +163,12 @@ class Problem:
             theta = np.concatenate([theta, [0.5] * len(self.tests)])
         return np.clip(theta, self.lower, self.upper)
 
+    def log_params(self, theta: np.ndarray) -> np.ndarray:
+        """log(p / p_prior), kept inside the box (the flow coordinate's box is wider)."""
+        return np.clip(self.A @ theta[: self.n_global], self.orig_lower, self.orig_upper)
+
     def params_at(self, theta: np.ndarray) -> PlantParams:
-        values = self.p0 * np.exp(theta[: self.n_global])
+        values = self.p0 * np.exp(self.log_params(theta))
         return replace(self.prior, **{n: float(v) for n, v in zip(self.names, values,
                                                                    strict=True)})
 
@@ -172,7 +185,7 @@ class Problem:
         params = self.params_at(theta)
         data = [self.test_residual(params, j, self.p2_at(theta, j))
                 for j in range(len(self.tests))]
-        prior_rows = theta[: self.n_global] / PRIOR_SIGMA_LOG
+        prior_rows = (self.A @ theta[: self.n_global]) / PRIOR_SIGMA_LOG
         return np.concatenate(data + [prior_rows])
 
     def jacobian(self, theta: np.ndarray, base: np.ndarray | None = None) -> np.ndarray:
@@ -247,7 +260,7 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
     for _ in range(2):
         res = least_squares(fun, theta, jac=jac, bounds=(prob.lower, prob.upper), method="trf",
                             x_scale=x_scale, loss="soft_l1", f_scale=ROBUST_F_SCALE,
-                            max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-6, gtol=1e-8)
+                            max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-5, gtol=1e-8)
         theta = res.x
         # Second pass: each test weighted by its own residual scale (robust: 1.4826 MAD), not
         # the noise at rest alone. On a rig or through a HIL link the error that is left
@@ -274,11 +287,12 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
         cov = np.linalg.inv(jtj) * max(chi2, 1e-12)
     except np.linalg.LinAlgError:
         cov = np.linalg.pinv(jtj) * max(chi2, 1e-12)
+    g = prob.n_global
+    cov_fit = cov[:g, :g]
+    cov = prob.A @ cov_fit @ prob.A.T  # back to log(p / p_prior)
     var = np.clip(np.diag(cov), 0.0, None)
     sd = np.sqrt(var)
-    corr = cov / np.outer(np.where(sd > 0, sd, 1.0), np.where(sd > 0, sd, 1.0))
-    g = prob.n_global
-    corr_g = corr[:g, :g]
+    corr_g = cov / np.outer(np.where(sd > 0, sd, 1.0), np.where(sd > 0, sd, 1.0))
     params = prob.params_at(theta)
     values = {n: getattr(params, n) for n in prob.names}
     worst: tuple[str, str, float] | None = None
@@ -295,7 +309,7 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
         shrink = prior_var / max(float(var[i]), 1e-300)
         strongly = any(abs(corr_g[i, j]) > CORR_LIMIT for j in range(g) if j != i)
         ident[n] = bool(shrink >= IDENT_SHRINK and not strongly)
-    combos = _combinations(prob.names, theta[:g], cov[:g, :g], prob.p0)
+    combos = _combinations(prob.names, prob.log_params(theta), cov, prob.p0)
     return FitResult(
         params=params, names=prob.names, values=values, stderr=stderr, identifiable=ident,
         correlation=corr_g, worst_pair=worst,

@@ -237,6 +237,7 @@ class Prediction:
     stop_at_s: float | None  # when the stop rule would cut the excitation
     peak_m: tuple[float, float]  # lowest and highest position, with the stop rule
     duration_s: float  # excitation + coast, with the stop rule
+    end_stop_uncut: bool = False  # without the stop rule the load would hit an end stop
 
 
 def predict(schedule: Schedule, test: TestSpec, params: PlantParams, dt_s: float,
@@ -254,11 +255,12 @@ def predict(schedule: Schedule, test: TestSpec, params: PlantParams, dt_s: float
     p = plant()
     lo_band, hi_band = schedule.band_m
     travel = 0.0
-    leaves = False
+    leaves = stops = False
     for u in profile + [0.0] * max(1, round(schedule.coast_s / dt_s)):
         p.step(u, dt_s)
         travel = max(travel, abs(p.position_m - start))
         leaves = leaves or not lo_band <= p.position_m <= hi_band
+        stops = stops or not 0.0 < p.position_m < params.stroke
     law = schedule.law(test, dt_s)
     p = plant()
     lo = hi = start
@@ -275,7 +277,7 @@ def predict(schedule: Schedule, test: TestSpec, params: PlantParams, dt_s: float
     stop_at = law.stop_index * dt_s if law.stop_index >= 0 else None
     duration = (k - (k_excite or 0)) * dt_s
     return Prediction(test.name, start, len(profile) * dt_s, travel, leaves, stop_at,
-                      (lo, hi), duration)
+                      (lo, hi), duration, stops)
 
 
 def check_schedule(schedule: Schedule, params: PlantParams, dt_s: float, safety: dict[str, Any],
@@ -320,10 +322,11 @@ def format_plan(schedule: Schedule, predictions: Sequence[Prediction]) -> str:
     for t in schedule.tests:
         p = by_name[t.name]
         stop = f"{p.stop_at_s:.2f} s" if p.stop_at_s is not None else "-"
-        uncut = f"{p.travel_uncut_m * 1000:.1f} mm" + ("!" if p.leaves_band_uncut else "")
+        uncut = (">" if p.end_stop_uncut else "") + f"{p.travel_uncut_m * 1000:.1f} mm" + (
+            "!" if p.leaves_band_uncut else "")
         lines.append(f"  {t.name:<12} {t.kind:<11} {t.amplitude_v:>6.2f} {t.duration_s:>5.2f} s "
                      f"{t.use:<8} {uncut:>12} {stop:>8} "
                      f"{p.peak_m[0]:>10.4f}..{p.peak_m[1]:.4f} m")
-    lines.append("  (! : the whole profile would leave the band; the stop rule cuts it. "
-                 "Predicted with the configured plant model.)")
+    lines.append("  (! : the whole profile would leave the band, the stop rule cuts it; > : it "
+                 "would hit an end stop. Predicted with the configured plant model.)")
     return "\n".join(lines)
