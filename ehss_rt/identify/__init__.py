@@ -172,7 +172,8 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         params_out[name] = {"value": value, "stderr": fr.stderr[name] if fitted else None,
                             "unit": units.get(name, ""),
                             "source": "fitted" if fitted else "carried over",
-                            **({"identifiable": fr.identifiable[name]} if fitted else {})}
+                            **({"identifiable": fr.identifiable[name],
+                                "kept_at_prior": name in fr.kept} if fitted else {})}
     from ehss_rt.plant import identify_input_gain
 
     b0 = identify_input_gain({"parameters": str(out_path), "front_end": front_end})
@@ -215,6 +216,8 @@ def format_result(result: dict[str, Any]) -> str:
             continue
         rel = 100 * p["stderr"] / abs(p["value"]) if p["value"] else math.inf
         tag = "" if p["identifiable"] else "  (not identifiable)"
+        if p.get("kept_at_prior"):
+            tag = "  (not identifiable: the prior's value kept)"
         lines.append(f"  {name:<10} {p['value']:>12.5g} {p['stderr']:>11.3g} {rel:>6.2g}%  "
                      f"fitted [{p['unit']}]{tag}")
     for name, c in result.get("combinations", {}).items():

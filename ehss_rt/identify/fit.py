@@ -232,6 +232,7 @@ class FitResult:
     message: str
     wall_s: float
     combinations: dict[str, dict[str, float]]
+    kept: tuple[str, ...] = ()  # fitted, not identifiable, left at the prior's value
 
 
 def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
@@ -310,12 +311,26 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
         strongly = any(abs(corr_g[i, j]) > CORR_LIMIT for j in range(g) if j != i)
         ident[n] = bool(shrink >= IDENT_SHRINK and not strongly)
     combos = _combinations(prob.names, prob.log_params(theta), cov, prob.p0)
+    kept: tuple[str, ...] = ()
+    flow = combos.get("i_fs^2*omega")
+    if flow is not None and not ident["i_fs"] and not ident["omega"]:
+        # The data fix only the product: keep i_fs as the prior had it and put the product
+        # into omega (the same response), rather than wherever the valley left them.
+        i_fs = prior.i_fs
+        omega = flow["value"] / (i_fs * i_fs)
+        lo, hi = spec.bounds.get("omega", (prior.omega / DEFAULT_BOUND_FACTOR,
+                                           prior.omega * DEFAULT_BOUND_FACTOR))
+        if lo <= omega <= hi:
+            params = replace(params, i_fs=i_fs, omega=omega)
+            values.update(i_fs=i_fs, omega=omega)
+            stderr["omega"] = omega * flow["stderr"] / flow["value"]  # given i_fs
+            kept = ("i_fs",)
     return FitResult(
         params=params, names=prob.names, values=values, stderr=stderr, identifiable=ident,
         correlation=corr_g, worst_pair=worst,
         p2_fractions=[prob.p2_at(theta, j) for j in range(len(used))],
         cost=float(res.cost), reduced_chi2=chi2, nfev=prob.evaluations, status=int(res.status),
-        message=str(res.message), wall_s=wall, combinations=combos)
+        message=str(res.message), wall_s=wall, combinations=combos, kept=kept)
 
 
 def _combinations(names: Sequence[str], theta: np.ndarray, cov: np.ndarray,

@@ -59,13 +59,24 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
             v, se = fit.values[key], fit.stderr[key]
             rel = 100.0 * se / abs(v) if v else math.inf
             tag = "" if fit.identifiable[key] else ", not identifiable"
-            new = (f"{key} = {v!r}".ljust(24) + f"# {unit}fitted: {v:.5g} +- {se:.3g} "
-                   f"({rel:.2g} %){tag}")
+            if key in fit.kept:
+                new = (_pad(f"{key} = {v!r}") + f"# {unit}not identifiable from these "
+                       f"tests (only i_fs^2*omega is): {prior_name}'s value kept")
+            elif key == "omega" and fit.kept:
+                new = (_pad(f"{key} = {v!r}") + f"# {unit}fitted as i_fs^2*omega / i_fs^2: "
+                       f"{v:.5g} +- {se:.3g} ({rel:.2g} %) given i_fs")
+            else:
+                new = (_pad(f"{key} = {v!r}") + f"# {unit}fitted: {v:.5g} +- {se:.3g} "
+                       f"({rel:.2g} %){tag}")
         else:
-            new = f"{line.split('#')[0].rstrip()}".ljust(24) + f"# {unit}carried over from " \
-                  f"{prior_name}"
+            new = _pad(line.split("#")[0].rstrip()) + f"# {unit}carried over from {prior_name}"
         lines.append(new)
     return "\n".join(lines) + "\n"
+
+
+def _pad(assignment: str) -> str:
+    """The value column as plant-paper.toml has it: comments from column 23, two spaces at least."""
+    return assignment.ljust(20) + "  "
 
 
 def excitation_figures(test: TestData) -> dict[str, float]:

@@ -63,8 +63,11 @@ def test_plant_file_says_where_each_value_came_from(corner) -> None:
     assert set(out["parameters"]) == set(loaded)
     for name, value in loaded.items():
         line = next(ln for ln in text.splitlines() if ln.startswith(f"{name} ="))
-        if name in ("beta", "omega", "b_l", "i_fs", "tau"):
-            assert "fitted:" in line and "+-" in line
+        if name == "i_fs":  # only i_fs^2 omega is identifiable: i_fs kept, omega fitted
+            assert "not identifiable" in line and "value kept" in line
+            assert value == load_params().i_fs
+        elif name in ("beta", "omega", "b_l", "tau"):
+            assert "fitted" in line and "+-" in line
             assert value == pytest.approx(out["parameters"][name]["value"])
         else:
             assert "carried over from plant-paper.toml" in line
