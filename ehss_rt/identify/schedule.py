@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +110,6 @@ class Schedule:
     return_gain: float = 20.0
     settle_tol_m: float = 1.5e-3
     settle_s: float = 0.3
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def start_of(self, test: TestSpec) -> float:
         return self.start_m if test.start_m is None else test.start_m
