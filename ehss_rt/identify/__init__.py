@@ -117,8 +117,11 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         trips = [r for r in runs if r.trip is not None]
         result["runs"] = [{"test": r.spec.name, "recording": r.recording, "trip": r.trip,
                            "stopped_by_rule": r.stopped_by_rule} for r in runs]
-        if trips:
-            result["trip"] = trips[0].trip
+        unsafe = [r for r in runs if not r.valve_safe_confirmed]
+        result["valve_safe_confirmed"] = not unsafe
+        result["valve_safe_reason"] = unsafe[0].valve_safe_reason if unsafe else None
+        if trips or unsafe:
+            result["trip"] = trips[0].trip if trips else None
             return result
         tests = []
         for r in runs:

@@ -26,6 +26,8 @@ class TestRun:
     trip: dict[str, Any] | None
     stopped_by_rule: bool
     wall_s: float
+    valve_safe_confirmed: bool = True
+    valve_safe_reason: str | None = None
 
 
 def return_speed_mps(params: PlantParams, u_v: float, front_end: str = "amplifier") -> float:
@@ -62,11 +64,16 @@ def run_schedule(cfg: dict[str, Any], schedule: Schedule, prior: PlantParams, re
                                    "index": i + 1}}
         result = run(run_cfg, record_path=path, controller=law, header_extra=extra)
         stopped = law.stop_index >= 0
-        runs.append(TestRun(test, str(path), result.trip, stopped, result.stats.wall_s))
+        runs.append(TestRun(test, str(path), result.trip, stopped, result.stats.wall_s,
+                            result.valve_safe_confirmed, result.valve_safe_reason))
         note = (f"stopped by the rule at {law.stop_index * dt:.2f} s" if stopped
                 else "ran its profile")
         if result.trip is not None:
             progress(f"  TRIP {result.trip['kind']}: {result.trip['detail']}; session ends")
+            break
+        if not result.valve_safe_confirmed:  # never start another test on a doubtful valve
+            progress(f"  the valve was NOT confirmed safe ({result.valve_safe_reason}); "
+                     "session ends")
             break
         progress(f"  done in {result.stats.wall_s:.1f} s wall, {note}")
         if result.stopped_by_operator:
