@@ -15,6 +15,7 @@ import numpy as np
 
 from ehss_rt.control.open_loop import COAST, EXCITE, FAILED, REST, STOPPED
 from ehss_rt.identify.fit import TestData
+from ehss_rt.loop import FLAG_OVERRUN, FLAG_SKIPPED
 from ehss_rt.recorder import read_recording
 from ehss_rt.safety import RUNNING, STOPPING, TRIPPED
 from ehss_rt.schema import ConfigError
@@ -83,17 +84,38 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     if span < MIN_TRAVEL_M:
         raise ConfigError(f"{path}: the load hardly moved ({span * 1000:.3f} mm); the sensor "
                           "saturated or the valve did not respond")
+    weight = _doubtful_samples(x, cols["flags"][k0:k1], quantum_of(cols["position_m"][live]))
     tail = rest[-max(5, round(0.1 * rate)):]
     xr = cols["position_m"][tail]
     x0 = float(np.mean(xr))
-    # The sensor's step: the smallest change seen anywhere in the run (a quantised transmitter
-    # shows it; a resting load on one code shows no scatter at all).
-    values = np.unique(cols["position_m"][live])
-    steps = np.diff(values)
-    quantum = float(np.min(steps)) if len(steps) else 0.0
+    quantum = quantum_of(cols["position_m"][live])
     resid = xr - np.polyval(np.polyfit(np.arange(len(xr)), xr, 1), np.arange(len(xr)))
     noise = max(float(np.std(resid)), quantum / math.sqrt(12.0), NOISE_FLOOR_M)
     return TestData(name=str(info.get("name", path.stem)), dt_s=dt,
                     u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
                     noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
-                    meta=dict(info), time_s=time_s)
+                    meta=dict(info), time_s=time_s, weight=weight)
+
+
+def quantum_of(positions: np.ndarray) -> float:
+    """The sensor's step: the smallest change seen anywhere in the run (a quantised
+    transmitter shows it; a resting load on one code shows no scatter at all)."""
+    steps = np.diff(np.unique(positions))
+    return float(np.min(steps)) if len(steps) else 0.0
+
+
+def _doubtful_samples(x: np.ndarray, flags: np.ndarray, quantum: float) -> np.ndarray | None:
+    """0 for the samples not to fit: a cycle that overran or skipped periods and the one
+    after it, and a repeat of the previous value while the load moves by several sensor steps
+    a sample (a stale answer: the I/O module or the HIL server had not updated)."""
+    bad = (flags.astype(np.int64) & (FLAG_OVERRUN | FLAG_SKIPPED)) != 0
+    bad[1:] |= bad[:-1].copy()
+    if len(x) > 7:
+        speed = np.zeros(len(x))
+        speed[3:-3] = np.abs(x[6:] - x[:-6]) / 6.0  # per sample
+        repeat = np.zeros(len(x), dtype=bool)
+        repeat[1:] = x[1:] == x[:-1]
+        bad |= repeat & (speed > 6.0 * max(quantum, NOISE_FLOOR_M))
+    if not bad.any():
+        return None
+    return (~bad).astype(float)

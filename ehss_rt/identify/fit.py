@@ -80,6 +80,9 @@ class TestData:
     # Sample times from the first one, where the loop skipped periods (a late wake-up on the
     # rig): the valve held its command over the gap. None: every sample dt_s apart.
     time_s: np.ndarray | None = None
+    # Per-sample weight of the residual: 0 for a sample the loop or the link marked doubtful
+    # (an overrun, skipped periods, a stale repeat while the load moves). None: all 1.
+    weight: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -178,7 +181,8 @@ class Problem:
     def test_residual(self, params: PlantParams, j: int, p2: float) -> np.ndarray:
         t = self.tests[j]
         sim = simulate(params, t, p2, self.spec.front_end)
-        return (sim - t.position_m) / t.noise_m
+        r = (sim - t.position_m) / t.noise_m
+        return r if t.weight is None else r * t.weight
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         self.evaluations += 1
