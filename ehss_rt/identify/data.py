@@ -84,6 +84,12 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     if span < MIN_TRAVEL_M:
         raise ConfigError(f"{path}: the load hardly moved ({span * 1000:.3f} mm); the sensor "
                           "saturated or the valve did not respond")
+    delay = 0.0
+    if (cfg.get("sensor") or {}).get("driver", "sim") != "sim":
+        # From the sample to the valve: half the read, control and safety, half the write.
+        lag_us = (0.5 * cols["read_us"][k0:k1] + cols["control_us"][k0:k1]
+                  + cols["safety_us"][k0:k1] + 0.5 * cols["write_us"][k0:k1])
+        delay = min(max(float(np.median(lag_us)) * 1e-6, 0.0), 0.9 * dt)
     weight = _doubtful_samples(x, cols["flags"][k0:k1], quantum_of(cols["position_m"][live]))
     tail = rest[-max(5, round(0.1 * rate)):]
     xr = cols["position_m"][tail]
@@ -94,7 +100,7 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     return TestData(name=str(info.get("name", path.stem)), dt_s=dt,
                     u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
                     noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
-                    meta=dict(info), time_s=time_s, weight=weight)
+                    meta=dict(info), time_s=time_s, weight=weight, delay_s=delay)
 
 
 def quantum_of(positions: np.ndarray) -> float:

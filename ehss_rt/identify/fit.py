@@ -83,6 +83,10 @@ class TestData:
     # Per-sample weight of the residual: 0 for a sample the loop or the link marked doubtful
     # (an overrun, skipped periods, a stale repeat while the load moves). None: all 1.
     weight: np.ndarray | None = None
+    # The command reaches the valve this long after the position was sampled (the I/O
+    # path: half the read, control, safety, half the write), below one period. 0 for the
+    # in-process plant, which applies each command from the sample on.
+    delay_s: float = 0.0
 
     @property
     def n(self) -> int:
@@ -119,9 +123,16 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
                       i_fs_a=params.i_fs, tau_s=params.tau)
     out = [0.0] * test.n
     step = plant.step
+    d = test.delay_s
+    u_prev = 0.0  # the load was at rest at 0 V
     for k, (u, h) in enumerate(zip(test.u_v.tolist(), test.steps_s(), strict=True)):
         out[k] = plant.position_m
-        step(u, h)
+        if 0.0 < d < h:
+            step(u_prev, d)  # the previous command until this one arrives
+            step(u, h - d)
+        else:
+            step(u, h)
+        u_prev = u
     return np.asarray(out)
 
 
