@@ -2,7 +2,19 @@
 
 Every law: constructor (gains, ``dt_s``, ``u_max_v``), ``reset()``,
 ``step(reference_m, position_m, velocity_mps=nan) -> volts`` (limited to +-u_max_v), plain-float
-attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none).
+attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none), and two
+plain-float inputs the loop sets every cycle (attribute stores: no call, no allocation):
+
+- ``reference_rate_mps`` before ``step``: the reference's own derivative (NTSM's e' = x' -
+  x_ref', Eq. 43);
+- ``u_applied_v`` after the write: the command the valve was given this cycle (after the
+  supervisor's ramp, clamp and slew, 0 V while held or in a dry run), the disturbance
+  observer's known input in the next cycle (Eq. 41).  ``step`` leaves its own command
+  there, for a law stepped without a loop.
+
+``u_max_v`` is the one command limit the runner resolves (the smallest of
+``safety.u_max_v`` and the valve driver's ``limit_v``), so the anti-windup knows the limit the
+valve really has.
 
 ``make_controller(cfg, dt_s, u_max_v)`` builds one from the resolved ``[controller]`` section::
 
@@ -20,8 +32,9 @@ attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none).
 
 Default differentiator bound L = 1 m/s^2 (``L_DEFAULT``), a bound on the load acceleration
 |x_l''| in the closed loop: on the plant (amplifier front end, paper's scenario) the peak is
-0.13 m/s^2 with STA and STA+DO and 0.54 m/s^2 with NTSM (which commands up to 3.2 V);
-tests/test_paper_scenario.py checks L_DEFAULT covers them.  Within that, L is kept low
+0.12 m/s^2 with STA and 0.53 m/s^2 with NTSM (which commands up to 3.2 V), measured with
+scipy's solve_ivp on the plant's ODE; tests/control/test_differentiator_on_plant.py checks
+L_DEFAULT covers them 1.5x over.  Within that, L is kept low
 because the differentiator's noise error grows as sqrt(L * noise) (tests: <= 4 sqrt(L eta)):
 with a 1 um quantised encoder the velocity estimate is good to ~1e-3 m/s.  The physical
 bound A_a p_s / m_l ~ 380 m/s^2 holds only against the stops and would make the estimate

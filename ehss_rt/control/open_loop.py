@@ -35,7 +35,7 @@ class OpenLoopTest:
                  "rest_cycles", "coast_cycles", "timeout_cycles", "lookahead_s", "window",
                  "ring", "ring_i", "phase", "k", "phase_k", "settled", "s",
                  "velocity_est_mps", "rho_hat", "supervisor", "stop_index", "excite_index",
-                 "_filled")
+                 "_filled", "reference_rate_mps", "u_applied_v")
 
     def __init__(self, profile_v: Sequence[float], start_m: float, dt_s: float, *,
                  stop_lo_m: float, stop_hi_m: float, return_gain: float = 20.0,
@@ -60,6 +60,8 @@ class OpenLoopTest:
         self.window = max(2, round(velocity_window_s / dt_s))
         self.ring = [0.0] * self.window
         self.supervisor: Any = None
+        self.reference_rate_mps = 0.0  # set by the loop every cycle (unused: open loop)
+        self.u_applied_v = 0.0  # set by the loop after the write (unused)
         self.reset()
 
     def bind_supervisor(self, supervisor: Any) -> None:
