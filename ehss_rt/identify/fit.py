@@ -41,6 +41,11 @@ DEFAULT_FIT = ("beta", "omega", "b_l", "i_fs", "tau")
 
 #: Default bounds, as factors of the prior value (the box the fit may search).
 DEFAULT_BOUND_FACTOR = 10.0
+#: Narrower for the amplifier's full-scale current, a data-sheet value: position data cannot
+#: tell it from the port width (only i_fs^2 omega), except where the spool hits its stop.
+#: Beyond x1.5 a 6 V pulse would put the spool on its stop (2.5 mm), and a noisy fit could
+#: "explain" timing errors that way instead of staying on the valley.
+BOUND_FACTORS = {"i_fs": 1.5}
 
 #: Prior standard deviation in log space (a factor e either way): weak on purpose.
 PRIOR_SIGMA_LOG = 1.0
@@ -153,8 +158,8 @@ class Problem:
         self.p0 = np.array([values[n] for n in self.names])
         lo, hi = [], []
         for name, p in zip(self.names, self.p0, strict=True):
-            b_lo, b_hi = spec.bounds.get(name, (p / DEFAULT_BOUND_FACTOR,
-                                                p * DEFAULT_BOUND_FACTOR))
+            f = BOUND_FACTORS.get(name, DEFAULT_BOUND_FACTOR)
+            b_lo, b_hi = spec.bounds.get(name, (p / f, p * f))
             lo.append(math.log(b_lo / p))
             hi.append(math.log(b_hi / p))
         n_p2 = len(self.tests) if spec.fit_p2 else 0
