@@ -10,7 +10,12 @@ the board outputs ``watchdog_volts`` with the enable off -- the valve centres ev
 process is gone, which no code on this side can guarantee.
 
 With ``status_reply`` the board answers each DAC frame with a STATUS frame (valve fault input,
-spool monitor counts); without it ``read_fault`` / ``read_monitor_volts`` return None.
+spool monitor counts) carrying that DAC frame's sequence number; without it ``read_fault`` /
+``read_monitor_volts`` return None. A STATUS is taken only if it answers a DAC frame this
+driver sent since open, and that frame went out after the one the held status answers; its
+age counts from the DAC frame it answers, so an old reply is never fresh. Anything else is
+counted (``foreign_statuses``) and ignored. (An 8-bit counter cannot tell a reply more than
+255 DAC frames late from a current one.)
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from typing import Any, ClassVar
 from ehss_rt.drivers import serial_codec as codec
 from ehss_rt.drivers import serial_link
 
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 INT16_MAX = 32767
 
@@ -71,6 +76,8 @@ class SerialDacOutput:
         self.status_stamp_ns = 0
         self.writes = 0
         self.statuses = 0
+        self.foreign_statuses = 0
+        self._sent_ns = [0] * 256  # when the DAC frame with each sequence number went out
 
     def counts_for(self, volts: float) -> int:
         counts = round(volts * self.fs_counts / self.fs_v)
@@ -83,11 +90,11 @@ class SerialDacOutput:
         if self.link is not None:
             return
         if not self.settings["port"]:
-            raise ValueError("valve.serial.port: no serial port configured")
+            raise ConfigError("valve.serial.port: no serial port configured")
         link = serial_link.acquire(self.settings)
         if link.on_status is not None:
             serial_link.release(link)
-            raise ValueError(f"{self.settings['port']}: another DAC already uses this port")
+            raise ConfigError(f"{self.settings['port']}: another DAC already uses this port")
         self._reset()
         link.on_status = self._on_status
         self.link = link
@@ -104,10 +111,20 @@ class SerialDacOutput:
         if link is None:
             return
         self.link = None
-        link.on_status = None
-        serial_link.release(link)
+        try:
+            link.on_status = None
+            serial_link.release(link)
+        except Exception:  # noqa: S110 - closing must not raise; the port is let go either way
+            pass
 
     def _on_status(self, seq: int, flags: int, monitor: int, stamp_ns: int) -> None:
+        sent = self._sent_ns[seq]
+        if not sent or sent <= self.status_stamp_ns:
+            # answers no frame we sent, or one sent no later than the one the status we hold
+            # answers: a late or repeated reply
+            self.foreign_statuses += 1
+            return
+        stamp_ns = sent  # the board read its inputs after this DAC frame reached it
         self.status_seq = seq
         self.status_flags = flags
         self.monitor_counts = monitor
@@ -132,6 +149,7 @@ class SerialDacOutput:
         crc = codec.crc16_modbus(frame, b, b + 5)
         frame[b + 5] = crc & 0xFF
         frame[b + 6] = crc >> 8
+        self._sent_ns[self.seq] = time.monotonic_ns()
         if not link.write(frame):
             self.fault = link.error or "DAC frame not sent: output queue full"
             return False
@@ -147,7 +165,7 @@ class SerialDacOutput:
             self.counts = self.counts_for(volts)
             return self._send()
         except Exception as exc:  # the cycle must go on
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return False
 
     def set_enable(self, on: bool) -> bool:
@@ -155,7 +173,7 @@ class SerialDacOutput:
             self.enabled = bool(on)
             return self._send()
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return False
 
     def _fresh_status(self) -> bool:
@@ -186,7 +204,7 @@ class SerialDacOutput:
                 return True
             return bool(flags & codec.STATUS_FAULT)
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return None
 
     def read_monitor_volts(self) -> float | None:
@@ -197,5 +215,5 @@ class SerialDacOutput:
                 return None
             return self.monitor_counts * self.fs_v / self.fs_counts
         except Exception as exc:
-            self.fault = f"serial DAC error: {exc!r}"
+            self.fault = f"serial DAC error: {type(exc).__name__}: {exc}"
             return None

@@ -14,6 +14,7 @@ module exists to avoid.
 
 from __future__ import annotations
 
+import errno
 import os
 import select
 import threading
@@ -25,6 +26,8 @@ if TYPE_CHECKING:
     import serial
 
 from ehss_rt.drivers import serial_codec as codec
+
+from ehss_rt.schema import ConfigError
 
 # pyserial's PARITY_NONE / EVEN / ODD are these letters; pyserial itself is imported when a
 # port opens, not when a valve config that merely lists this transport is loaded.
@@ -47,6 +50,11 @@ class SerialLink:
     # cycle): only the newest bytes matter ("newest frame wins"), so older ones are dropped
     # unparsed instead of costing a millisecond of parsing in one cycle.
     BACKLOG_KEEP = 256
+    # At most this many reads per call (up to 256 KiB): more means the input comes faster
+    # than it can be read, and the call must still end (a total deadline on every read()).
+    MAX_DRAIN_READS = 64
+    # A read returning this much may have emptied a full line-discipline buffer: read again.
+    REFILL_BYTES = 2048
 
     def __init__(self, settings: dict[str, Any]) -> None:
         self.settings = settings
@@ -61,6 +69,11 @@ class SerialLink:
         self.error: str | None = None  # the port failed (disconnect): latched until reopened
         self._rxbuf = bytearray(4096)
         self._rxview = memoryview(self._rxbuf)
+        self._probe = bytearray(4096)
+        self._probe_view = memoryview(self._probe)
+        self._backlog = bytearray()
+        self._drained_ns = 0  # when service() last started and then found the port empty
+        self.rx_after_ns = 0  # the previous such time, as seen by the frames of this call
         self._poll = select.poll()
         self.on_sample: SampleHandler | None = None
         self.on_status: StatusHandler | None = None
@@ -69,6 +82,7 @@ class SerialLink:
         self.rx_bytes = 0
         self.tx_bytes = 0
         self.backlog_dropped = 0
+        self.drain_capped = 0
         self.short_writes = 0
 
     def open(self) -> None:
@@ -84,6 +98,10 @@ class SerialLink:
         self._poll.register(self.fd, select.POLLIN | select.POLLHUP | select.POLLERR)
         self.error = None
         self.scanner.clear()
+        # Whatever waits in the port was sent before this process looked: of unknown age.
+        # Discard it, so every frame seen from now on was completed after this moment.
+        self.ser.reset_input_buffer()
+        self._drained_ns = self.rx_after_ns = time.monotonic_ns()
         if s["low_latency"]:
             try:
                 self.ser.set_low_latency_mode(True)
@@ -143,16 +161,36 @@ class SerialLink:
         except (OSError, ValueError):
             return False
 
-    def service(self) -> int:
-        """Drain what has arrived (never blocks) and dispatch it; the number of frames seen."""
-        if self.fd < 0 or self.error is not None:
-            return 0
+    def _read_into(self, view: memoryview) -> int:
+        """One non-blocking read: bytes read, 0 if none, -1 if the port failed."""
         try:
-            n = os.readv(self.fd, (self._rxview,))
+            return os.readv(self.fd, (view,))
         except BlockingIOError:
             return 0
         except OSError as exc:
-            self._fail(f"port read failed: {exc.strerror or exc}")
+            if exc.errno in (errno.EIO, errno.ENXIO, errno.ENODEV):
+                # the device went away under the read (USB unplugged, pty master closed)
+                self._fail(f"port disconnected ({exc.strerror})")
+            else:
+                self._fail(f"port read failed: {exc.strerror or exc}")
+            return -1
+
+    def service(self) -> int:
+        """Drain everything that has arrived (never blocks) and dispatch the newest of it.
+
+        Reads until the port is empty, not one buffer's worth: after a stall the bytes at the
+        front of the queue are the oldest, and a value parsed from them would be taken for the
+        newest (a read short of ``REFILL_BYTES`` already found the port's buffer not full).
+        Only the last ``BACKLOG_KEEP`` bytes are parsed ("newest frame wins"). The
+        number of frames seen is returned; ``rx_after_ns`` is then when the previous call
+        found the port empty, the earliest time any frame seen now can have been completed.
+        """
+        if self.fd < 0 or self.error is not None:
+            return 0
+        start = time.monotonic_ns()
+        view = self._rxview
+        n = self._read_into(view)
+        if n < 0:
             return 0
         if n == 0:
             # pyserial sets VMIN = VTIME = 0, so an empty read returns 0, not EAGAIN; only a
@@ -163,18 +201,51 @@ class SerialLink:
                 events = []
             if events and events[0][1] & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
                 self._fail("port disconnected (hangup)")
+            self.rx_after_ns = self._drained_ns
+            self._drained_ns = start
             return 0
-        self.rx_bytes += n
+        # Read again until the port says empty: a tty hands over at most its line
+        # discipline's buffer (4 KiB on Linux) per read and refills it from the kernel's queue
+        # behind, so a large read is no proof of an empty port. A read well short of that
+        # buffer found it not full: nothing was queued behind it (the common cycle: one read).
+        m = self._read_into(self._probe_view) if n >= self.REFILL_BYTES else 0
+        if m < 0:
+            return 0
+        keep = self.BACKLOG_KEEP
         scanner = self.scanner
-        if n > self.BACKLOG_KEEP:
-            self.backlog_dropped += n - self.BACKLOG_KEEP
-            scanner.clear()
-            scanner.feed(self._rxview[n - self.BACKLOG_KEEP:n])
-            # the cut lands mid-frame: the first bytes are not the sender's garbage
-            first = True
+        total = n + m
+        first = False
+        if m == 0 and n <= keep:
+            scanner.feed(view[:n])
         else:
-            scanner.feed(self._rxview[:n])
-            first = False
+            data = self._backlog
+            data[:] = view[:n]
+            data += self._probe_view[:m]
+            reads = 2
+            while m > 0:
+                if len(data) > 8 * keep:
+                    del data[:len(data) - keep]
+                reads += 1
+                if reads > self.MAX_DRAIN_READS:
+                    # the input arrives faster than it can be read: nothing seen in this
+                    # call can be called the newest. Drop it; the sample ages into STALE.
+                    self.drain_capped += 1
+                    self.backlog_dropped += total
+                    scanner.clear()
+                    return 0
+                m = self._read_into(self._probe_view)
+                if m < 0:
+                    return 0
+                total += m
+                data += self._probe_view[:m]
+            self.backlog_dropped += max(0, total - keep)
+            scanner.clear()
+            scanner.feed(data[-keep:] if len(data) > keep else data)
+            # a cut lands mid-frame: the first bytes are not the sender's garbage
+            first = True
+        self.rx_bytes += total
+        self.rx_after_ns = self._drained_ns
+        self._drained_ns = start
         stamp = time.monotonic_ns()
         frames = 0
         while True:
@@ -219,7 +290,7 @@ def acquire(settings: dict[str, Any]) -> SerialLink:
         else:
             for key in _SHARED:
                 if link.settings[key] != settings[key]:
-                    raise ValueError(f"{settings['port']}: {key} {settings[key]!r} differs from "
+                    raise ConfigError(f"{settings['port']}: {key} {settings[key]!r} differs from "
                                      f"{link.settings[key]!r} set by the driver sharing the port")
             # a later user may add ASCII parsing (the DAC acquires with binary only)
             if settings["ascii"] and not link.scanner.ascii_lines:
@@ -260,9 +331,9 @@ def link_settings(options: dict[str, Any], ascii_lines: bool = False,
                                         "exclusive", "low_latency")}
     sync = options["sync"]
     if not (1 <= len(sync) <= 4) or not all(isinstance(b, int) and 0 <= b <= 255 for b in sync):
-        raise ValueError(f"sync: {sync!r} is not 1 to 4 byte values")
+        raise ConfigError(f"sync: {sync!r} is not 1 to 4 byte values")
     if sync[0] < 0x80:
-        raise ValueError(f"sync: the first byte {sync[0]:#x} must be >= 0x80")
+        raise ConfigError(f"sync: the first byte {sync[0]:#x} must be >= 0x80")
     settings["sync"] = bytes(sync)
     settings["ascii"] = ascii_lines
     settings["ascii_checksum"] = ascii_checksum
