@@ -169,14 +169,12 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     dt_s = 1.0 / loop_cfg["rate_hz"]
     limit = command_limit(cfg)
     controller_cfg = cfg["controller"]
-    if controller is None and controller_cfg["kind"] == "sta_do" and (
-            controller_cfg["do"]["b0"] is None):
-        if cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]:
-            # On hardware the configured plant model is not the rig: never take b0 from it.
-            raise ConfigError(
-                f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} "
-                "is hardware: run `ehss-rt identify CONFIG` on the rig and set "
-                "controller.do.b0 from its result")
+    needs_b0 = controller is None and controller_cfg["kind"] == "sta_do" and (
+        controller_cfg["do"]["b0"] is None)
+    # On hardware the configured plant model is not the rig: never take b0 from it (refused
+    # once the drivers have checked their own settings, before anything opens).
+    b0_refused = needs_b0 and cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]
+    if needs_b0 and not b0_refused:
         from ehss_rt.plant import identify_input_gain
 
         try:
@@ -201,6 +199,11 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         raise
     except Exception as exc:
         raise _setup_failed("building the drivers", exc) from exc
+    if b0_refused:
+        raise ConfigError(
+            f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} is "
+            "hardware: run `ehss-rt identify CONFIG` on the rig and set controller.do.b0 from "
+            "its result")
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
     supervisor = Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,

@@ -322,7 +322,9 @@ def test_a_run_whose_valve_refuses_safe_exits_8_and_says_so_everywhere(capfd,
                        "--set", "hil.server=''", "--set", f"sensor.endpoint={coupler.endpoint!r}",
                        "--set", f"valve.modbus.endpoint={coupler.endpoint!r}",
                        "--set", "loop.overrun_max_consecutive=1000000",
-                       "--set", "loop.overrun_max_total=1000000", "--set", "loop.priority=0"])
+                       "--set", "loop.overrun_max_total=1000000", "--set", "loop.priority=0",
+                       # hardware drivers without a HIL server: b0 is never taken from the model
+                       "--set", "controller.do.b0=0.0078"])
     out, err = capfd.readouterr()
     assert rc == 8, err[-3000:]
     summary = json.loads(out)
