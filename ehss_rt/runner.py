@@ -155,14 +155,15 @@ def _guarded_drivers(*objs: Any) -> list[Any]:
 
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
         work_injector: Any = None, wrap_drivers: Any = None,
-        controller: Any = None, stop_baseline: int = 0,
+        controller: Any = None, stop_baseline: int = 0, console: Any = None,
         header_extra: dict[str, Any] | None = None) -> RunResult:
     """Run one configured experiment. ``wrap_drivers(sensor, valve) -> (sensor, valve)`` lets
     fault injection sit between the loop and the drivers; ``controller`` replaces the
     configured law (identification runs an open-loop profile; a law with
     ``bind_supervisor`` gets the supervisor, to end its run with a controlled stop), and
     ``header_extra`` goes into the recording's header. Operator stops counted before
-    ``stop_baseline`` belong to an earlier run in this process (the fault matrix)."""
+    ``stop_baseline`` belong to an earlier run in this process (the fault matrix).
+    ``console`` (:class:`ehss_rt.console.ConsoleOptions`) starts the live console beside it."""
     from ehss_rt.control import make_controller
 
     loop_cfg = cfg["loop"]
@@ -234,6 +235,15 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                 overrun_max_total=loop_cfg["overrun_max_total"], work_injector=work_injector,
                 stop=STOP, stop_baseline=stop_baseline)
 
+    if console is not None and path is None:
+        raise ConfigError("--console/--stream need the recording (record.enabled = true): "
+                          "the console watches the loop through it")
+    live = None
+    if console is not None:
+        from ehss_rt.console.live import LiveTuning
+
+        live = LiveTuning(cfg, controller_cfg, controller, reference, supervisor, loop)
+
     header: dict[str, Any] = {
         "config": public(cfg), "versions": package_versions(), "dry_run": dry_run,
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
@@ -276,6 +286,13 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             recorder = NullRecorder()
         recorder.open()
         loop.recorder = recorder
+        if live is not None:
+            stack.callback(live.stop)
+            try:
+                live.start(console, path, dry_run)  # type: ignore[arg-type]
+            except BaseException:
+                recorder.close()  # nothing ran: the recording is only its header
+                raise
         try:
             stats = loop.run()
         finally:
@@ -283,6 +300,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
                 supervisor.make_valve_safe()
             finally:  # nothing recorded is lost, whatever safe() did
                 rows = recorder.close()
+                if live is not None:
+                    live.autosave(path)  # type: ignore[arg-type]
     sup = supervisor
     if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
         # The safe() that close() made, after the supervisor's last one.
