@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 from ehss_rt.resources import config_path
@@ -12,6 +14,17 @@ from ehss_rt.resources import config_path
 TRANSMITTER = ["--set", "sensor.noise_m=2e-5", "--set", "sensor.quantum_m=1.085e-5"]
 
 FITTED = ("beta", "omega", "b_l", "i_fs", "tau")
+
+
+def run_cli(*args: str, cwd: Path, timeout: float = 400.0,
+            check: bool = False) -> subprocess.CompletedProcess[str]:
+    """``ehss-rt ARGS`` as a new process, the way a user runs it (here, not imported from a
+    conftest: another folder's conftest module shares the name)."""
+    proc = subprocess.run([sys.executable, "-m", "ehss_rt.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"ehss-rt {' '.join(args)} -> {proc.returncode}\n{proc.stderr}")
+    return proc
 
 
 def shipped_values() -> dict[str, float]:

@@ -7,8 +7,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from conftest import run_cli
-from identify_helpers import check_recovered, write_perturbed
+from identify_helpers import check_recovered, run_cli, write_perturbed
 
 PERTURBED = {"beta": 1.3, "omega": 0.8, "b_l": 1.4, "i_fs": 1.1, "tau": 1.5}
 

@@ -9,7 +9,7 @@ import math
 from pathlib import Path
 
 import pytest
-from conftest import run_cli
+from identify_helpers import run_cli
 
 from ehss_rt.config import load_config
 from ehss_rt.control.open_loop import DONE, STOPPED, OpenLoopTest

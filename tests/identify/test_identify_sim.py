@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from identify_helpers import TRANSMITTER, check_recovered, write_perturbed
+from identify_helpers import TRANSMITTER, check_recovered, run_cli, write_perturbed
 
 from ehss_rt.plant import load_params
 from ehss_rt.recorder import read_recording
@@ -21,7 +21,6 @@ INSIDE = {"beta": 0.8, "omega": 1.2, "b_l": 0.7, "i_fs": 0.9, "tau": 1.3}
 
 @pytest.fixture(scope="module")
 def corner(tmp_path_factory: pytest.TempPathFactory):
-    from conftest import run_cli
 
     d = tmp_path_factory.mktemp("corner")
     truth = write_perturbed(d / "truth.toml", CORNER)
@@ -90,7 +89,6 @@ def test_no_test_left_the_band_nor_tripped(corner) -> None:
 
 
 def test_model_and_bench_run_on_the_identified_plant(corner) -> None:
-    from conftest import run_cli
 
     d = corner[0]
     model = run_cli("model", "--set", "plant.parameters=id.toml", cwd=d, check=True)
@@ -107,7 +105,6 @@ def test_model_and_bench_run_on_the_identified_plant(corner) -> None:
 def test_inside_the_box_from_recordings_offline(tmp_path: Path) -> None:
     """A second known set: the short schedule run on the plant, then `--from` fits its
     recordings without running anything."""
-    from conftest import run_cli
 
     from ehss_rt.config import load_config
     from ehss_rt.identify.schedule import load_schedule
