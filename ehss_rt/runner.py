@@ -157,11 +157,14 @@ def _guarded_drivers(*objs: Any) -> list[Any]:
 
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
         work_injector: Any = None, wrap_drivers: Any = None,
-        controller: Any = None, stop_baseline: int = 0, console: Any = None) -> RunResult:
+        controller: Any = None, stop_baseline: int = 0, console: Any = None,
+        header_extra: dict[str, Any] | None = None) -> RunResult:
     """Run one configured experiment. ``wrap_drivers(sensor, valve) -> (sensor, valve)`` lets
     fault injection sit between the loop and the drivers; ``controller`` replaces the
-    configured law (identification runs an open-loop profile). Operator stops counted
-    before ``stop_baseline`` belong to an earlier run in this process (the fault matrix).
+    configured law (identification runs an open-loop profile; a law with
+    ``bind_supervisor`` gets the supervisor, to end its run with a controlled stop), and
+    ``header_extra`` goes into the recording's header. Operator stops counted before
+    ``stop_baseline`` belong to an earlier run in this process (the fault matrix).
     ``console`` (:class:`ehss_rt.console.ConsoleOptions`) starts the live console beside it."""
     from ehss_rt.control import make_controller
 
@@ -169,8 +172,12 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     dt_s = 1.0 / loop_cfg["rate_hz"]
     limit = command_limit(cfg)
     controller_cfg = cfg["controller"]
-    if controller is None and controller_cfg["kind"] == "sta_do" and (
-            controller_cfg["do"]["b0"] is None):
+    needs_b0 = controller is None and controller_cfg["kind"] == "sta_do" and (
+        controller_cfg["do"]["b0"] is None)
+    # On hardware the configured plant model is not the rig: never take b0 from it (refused
+    # once the drivers have checked their own settings, before anything opens).
+    b0_refused = needs_b0 and cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]
+    if needs_b0 and not b0_refused:
         from ehss_rt.plant import identify_input_gain
 
         try:
@@ -195,11 +202,19 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         raise
     except Exception as exc:
         raise _setup_failed("building the drivers", exc) from exc
+    if b0_refused:
+        raise ConfigError(
+            f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} is "
+            "hardware: run `ehss-rt identify CONFIG` on the rig and set controller.do.b0 from "
+            "its result")
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
     supervisor = Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,
                              "slew_v_per_s": limit.slew_v_per_s}, dt_s, valve,
                             hold_valve=dry_run)
+    bind = getattr(controller, "bind_supervisor", None)
+    if bind is not None:
+        bind(supervisor)
     clock = rt.VirtualClock() if loop_cfg["clock"] == "virtual" else rt.RealClock(
         int(loop_cfg["spin_us"] * 1000))
 
@@ -236,6 +251,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
         "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
         "controller_resolved": controller_cfg, "command_limit": limit.as_dict(),
+        **(header_extra or {}),
     }
     rt_status = rt.RtStatus()
     stats: LoopStats
