@@ -110,8 +110,17 @@ class LiveRun:
         """Ask for a controlled stop (SIGTERM, as Ctrl-C) and return the run's JSON summary."""
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)
-        out, _ = self.proc.communicate(timeout=timeout_s)
+        # stdout alone: communicate() would also read stderr, racing the reader thread for
+        # the last lines (a log line taken by it never reaches self.stderr)
+        assert self.proc.stdout is not None
+        chunks: list[str] = []
+        drain = threading.Thread(target=lambda: chunks.append(self.proc.stdout.read()),
+                                 daemon=True)
+        drain.start()
+        self.proc.wait(timeout=timeout_s)
+        drain.join(10)
         self._reader.join(10)
+        out = "".join(chunks)
         try:
             return json.loads(out.strip().splitlines()[-1])
         except (IndexError, json.JSONDecodeError):
