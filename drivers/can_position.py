@@ -104,7 +104,12 @@ class CanPositionSensor(Driver):
         # one PDO per event-timer period (or per SYNC): see drivers/device_clock.py
         period_ns = self.sync_ns if options["transmission"] == "sync" and self.sync_ns else \
             int(options["event_timer_ms"] * 1e6)
-        self.clock = DeviceClock(period_ns, self.fault_ns)
+        # A PDO carries no sequence number: frames lost unseen (an overflowing receive queue, a
+        # stalled adapter) cannot be told from frames held back, so a sighting more than two
+        # periods later than counted restarts the estimate at the sighting. Counting on over a
+        # loss would date the value up to fault_after_ms too early, and the supervisor, which
+        # takes speed over the samples' own stamps, would see the whole gap's travel as a spike.
+        self.clock = DeviceClock(period_ns, min(self.fault_ns, 2 * period_ns))
         self.send_slack_ns = min(period_ns, 5_000_000)
         self.shared: can_bus.SharedBus | None = None
         self.sample = PositionSample()

@@ -388,3 +388,24 @@ def test_device_clock_with_a_drain_bound_stays_within_it_and_monotonic(
         assert earliest <= stamp <= seen
         assert stamp > last
         last = stamp
+
+
+def test_frames_lost_unseen_do_not_compress_the_stamps() -> None:
+    """A notifier-fed PDO has no sequence number. After 30 frames lost unseen, the next value
+    was taken about when it was seen; dated by counting one period on from the last (as if
+    nothing was lost) it would look 1 ms after its predecessor, and the supervisor's speed
+    over the stamps would read the 31 ms of travel as 31 times the real speed. Physics: a load
+    moving at v covers v x 31 ms between the two values; the speed over their stamps must be
+    near v."""
+    sensor = CanPositionSensor(options("unused", rx="notifier", event_timer_ms=1), {})
+    period_ns, speed_mps = 1_000_000, 0.05
+    t_ns, stamps, positions = 10**12, [], []
+    for k in [*range(10), *range(41, 50)]:  # frames 10..40 never arrive
+        seen_ns = t_ns + k * period_ns
+        counts = round(speed_mps * k * period_ns * 1e-9 / 1e-6)  # 1 um per count
+        sensor._on_pdo(encode_position(counts, 4, False, "little"), seen_ns)
+        stamps.append(sensor.sample.stamp_ns)
+        positions.append(sensor.sample.position_m)
+    gap = 10  # the first value after the loss
+    speed = (positions[gap] - positions[gap - 1]) / ((stamps[gap] - stamps[gap - 1]) * 1e-9)
+    assert speed == pytest.approx(speed_mps, rel=0.1)
