@@ -19,11 +19,24 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 TOKEN_NAME = "tester"
 SECRET = "s3cret-token-for-tests"
 TOKEN = f"{TOKEN_NAME}:{SECRET}"
+
+def read_recording(path: Path | str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(header, column name -> array) of a recording, read with numpy alone as the README's
+    format section says (not through the project's reader)."""
+    with open(path, "rb") as f:
+        assert f.readline() == b"EHSSREC1\n"
+        header = json.loads(f.readline())
+    n, off = header["ncols"], header["data_offset"]
+    rows = (os.path.getsize(path) - off) // (8 * n)
+    data = np.fromfile(path, dtype="<f8", offset=off, count=rows * n).reshape(rows, n)
+    return header, {c: data[:, i] for i, c in enumerate(header["columns"])}
+
 
 
 class LiveRun:

@@ -7,17 +7,7 @@ import math
 import os
 
 import numpy as np
-from live_console import SECRET, TOKEN_NAME
-
-
-def _read(path):
-    with open(path, "rb") as f:
-        assert f.readline() == b"EHSSREC1\n"
-        header = json.loads(f.readline())
-    n, off = header["ncols"], header["data_offset"]
-    rows = (os.path.getsize(path) - off) // (8 * n)
-    data = np.fromfile(path, dtype="<f8", offset=off, count=rows * n).reshape(rows, n)
-    return header, {c: data[:, i] for i, c in enumerate(header["columns"])}
+from live_console import SECRET, TOKEN_NAME, read_recording
 
 
 def test_status_params_change_and_audit_real_clock(live_run):
@@ -66,7 +56,7 @@ def test_status_params_change_and_audit_real_clock(live_run):
     assert events[0]["who"].startswith(f"{TOKEN_NAME}@127.0.0.1:")
     assert math.isclose(events[0]["t_s"], applied / 200.0, abs_tol=1e-9)
 
-    _, cols = _read(run.recording)
+    _, cols = read_recording(run.recording)
     row = int(np.flatnonzero(cols["cycle"] == applied)[0])
     u = cols["u_cmd_v"]
     s = cols["s"][row]

@@ -12,18 +12,9 @@ import time
 import tomllib
 
 import numpy as np
+from live_console import read_recording
 
 K1 = "controller.sta.k1"
-
-
-def _read(path):
-    with open(path, "rb") as f:
-        assert f.readline() == b"EHSSREC1\n"
-        header = json.loads(f.readline())
-    n, off = header["ncols"], header["data_offset"]
-    rows = (os.path.getsize(path) - off) // (8 * n)
-    data = np.fromfile(path, dtype="<f8", offset=off, count=rows * n).reshape(rows, n)
-    return header, {c: data[:, i] for i, c in enumerate(header["columns"])}
 
 
 def _wait_capture(run, count: int, timeout_s: float = 30.0):
@@ -66,7 +57,7 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     code, body = run.post("/api/capture", {**spec, "edge": "sideways"})
     assert code == 400 and "edge" in body["error"]
     cap = _wait_capture(run, 1)["files"][0]
-    header, cols = _read(cap["path"])
+    header, cols = read_recording(cap["path"])
     assert len(cols["t_s"]) == 200 and header["capture"]["channel"] == "position_m"
     x = cols["position_m"]
     pre = 50  # 25 % of 200 rows
@@ -106,7 +97,7 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     run.finish()
 
     # the capture holds every cycle (consecutive rows of the recording), not the decimation
-    rh, rec = _read(run.recording)
+    rh, rec = read_recording(run.recording)
     start = int(np.flatnonzero(rec["cycle"] == captured[0, header["columns"].index("cycle")])[0])
     whole = np.column_stack([rec[c] for c in rh["columns"]])[start:start + len(captured)]
     assert np.array_equal(whole, captured, equal_nan=True)
@@ -121,7 +112,7 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
                             str(tmp_path / "again.ehrec")], capture_output=True, text=True,
                            timeout=120, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
-    h, _ = _read(tmp_path / "again.ehrec")
+    h, _ = read_recording(tmp_path / "again.ehrec")
     assert h["config"]["controller"]["sta"]["k1"] == 5.5
 
     # the report shows the events in its JSON and marks them on its plot
