@@ -184,7 +184,10 @@ class Supervisor:
         stamp = sample.stamp_ns
         elapsed_ns = stamp - self.last_stamp_ns
         self.last_stamp_ns = stamp
-        velocity = (position - last) * 1e9 / elapsed_ns if elapsed_ns > 0 else 0.0
+        if elapsed_ns > 0:
+            velocity = (position - last) * 1e9 / elapsed_ns
+        else:  # the same stamp: the same sample, so a moved value is no physical motion
+            velocity = 0.0 if position == last else BIG
         if velocity != velocity:  # a non-finite position, already noted in a dry run
             velocity = 0.0
         if not -self.vel_max <= velocity <= self.vel_max:  # NaN fails too

@@ -94,6 +94,21 @@ def test_velocity_uses_the_samples_own_time():
     assert sup.state == RUNNING
 
 
+def test_a_value_that_moves_under_an_unchanged_stamp_trips():
+    """One stamp is one sample: a value that changed without time passing is no motion a load
+    can make (a spike injected into a repeated sample read 0 m/s and went unseen), while the
+    same value repeated under its stamp is no motion at all."""
+    sup = Supervisor(safety(velocity_max_mps=0.5), DT, Valve())
+    sample = PositionSample()
+    k = running(sup, sample)
+    stamp = sample.stamp_ns
+    sup.check(k, k * DT, sample, 0.0)  # repeated: same value, same stamp
+    assert sup.state == RUNNING
+    sample.set(sample.position_m + 0.02, stamp, OK, "")
+    sup.check(k + 1, (k + 1) * DT, sample, 0.0)
+    assert sup.state == TRIPPED and sup.trip.kind == "velocity_limit"
+
+
 @settings(max_examples=40, deadline=None)
 @given(n=st.integers(1, 50))
 def test_stale_trips_after_exactly_n_cycles(n: int):
