@@ -13,6 +13,7 @@ import copy
 import difflib
 import tomllib
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -140,8 +141,31 @@ HIL = {
 }
 
 
+#: ``controller.do.b0``'s word for "the input gain of the identified plant file configured as
+#: plant.parameters" (ehss_rt.runner resolves it; docs/identification.md).
+B0_FROM_PLANT_FILE = "from-plant-file"
+
+
+@dataclass(frozen=True)
+class _GainOrWord(Key):
+    """A positive number, absent, or one word (``B0_FROM_PLANT_FILE``)."""
+
+    word: str = ""
+
+    def check(self, dotted: str, value: Any) -> Any:
+        if isinstance(value, str):
+            if value == self.word:
+                return value
+            raise ConfigError(f"{dotted}: {value!r} is neither a number nor {self.word!r}")
+        return super().check(dotted, value)
+
+
 # Keys of [controller] whose allowed values are narrower than their default's type says.
 CONTROLLER_KEYS: dict[str, Key] = {
+    "do.b0": _GainOrWord(float, None, "the DO's nominal input gain; absent: from the configured "
+                         f"plant model (simulation and HIL only); {B0_FROM_PLANT_FILE!r}: from "
+                         "plant.parameters, a file `ehss-rt identify` wrote", "m/s/V",
+                         min=0.0, min_exclusive=True, optional=True, word=B0_FROM_PLANT_FILE),
     "kind": Key(str, "sta_do", "control law", choices=("sta", "sta_do", "ntsm", "pid")),
     "preset": Key(str, "simulation", "gain preset: Section 6 or Section 8 of the paper",
                   choices=("simulation", "experiment")),

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ehss_rt import drivers, rt
-from ehss_rt.config import ConfigError, public
+from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError, public
 from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
 from ehss_rt.loop import COLUMNS, Loop, LoopStats, StopRequests
@@ -172,6 +172,15 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     dt_s = 1.0 / loop_cfg["rate_hz"]
     limit = command_limit(cfg)
     controller_cfg = cfg["controller"]
+    plant_cfg = {**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")}
+    if controller is None and controller_cfg["do"]["b0"] == B0_FROM_PLANT_FILE:
+        from ehss_rt.plant import b0_from_plant_file
+
+        try:
+            b0_file = b0_from_plant_file(plant_cfg)
+        except ValueError as exc:
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0_file}}
     needs_b0 = controller is None and controller_cfg["kind"] == "sta_do" and (
         controller_cfg["do"]["b0"] is None)
     # On hardware the configured plant model is not the rig: never take b0 from it (refused
@@ -181,7 +190,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         from ehss_rt.plant import identify_input_gain
 
         try:
-            b0 = identify_input_gain({**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")})
+            b0 = identify_input_gain(plant_cfg)
         except ValueError as exc:
             raise ConfigError(str(exc).splitlines()[0]) from None
         if not b0 > 0.0:  # e.g. the one-way force of Eq. 9: both steps move the load out
@@ -206,7 +215,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         raise ConfigError(
             f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} is "
             "hardware: run `ehss-rt identify CONFIG` on the rig and set controller.do.b0 from "
-            "its result")
+            f"its result (or {B0_FROM_PLANT_FILE!r} with plant.parameters = the file it wrote)")
     if wrap_drivers is not None:
         sensor, valve = wrap_drivers(sensor, valve)
     supervisor = Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,

@@ -84,12 +84,9 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     if span < MIN_TRAVEL_M:
         raise ConfigError(f"{path}: the load hardly moved ({span * 1000:.3f} mm); the sensor "
                           "saturated or the valve did not respond")
-    delay = 0.0
+    delay: float | np.ndarray = 0.0
     if (cfg.get("sensor") or {}).get("driver", "sim") != "sim":
-        # From the sample to the valve: half the read, control and safety, half the write.
-        lag_us = (0.5 * cols["read_us"][k0:k1] + cols["control_us"][k0:k1]
-                  + cols["safety_us"][k0:k1] + 0.5 * cols["write_us"][k0:k1])
-        delay = min(max(float(np.median(lag_us)) * 1e-6, 0.0), 0.9 * dt)
+        time_s, delay = _io_timing(cols, k0, k1, dt, t)
     weight = _doubtful_samples(x, cols["flags"][k0:k1], quantum_of(cols["position_m"][live]))
     tail = rest[-max(5, round(0.1 * rate)):]
     xr = cols["position_m"][tail]
@@ -101,6 +98,26 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
                     u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
                     noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
                     meta=dict(info), time_s=time_s, weight=weight, delay_s=delay)
+
+
+def _io_timing(cols: dict[str, np.ndarray], k0: int, k1: int, dt: float,
+               t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """When each sample was taken and when its command reached the valve, for a driver that
+    talks to the plant over a link: the loop woke ``wake_latency_us`` after its deadline (less
+    the periods it skipped), the position was sampled half-way through the read, and the
+    command arrived half-way through the write, after the read, control and safety. Returns
+    the sample times from the first one and each command's delay after its sample (within
+    0..0.9 of the time to the next sample)."""
+    sl = slice(k0, k1)
+    wake = np.clip(cols["wake_latency_us"][sl] * 1e-6, 0.0, None)
+    wake = np.where(wake >= dt, np.mod(wake, dt), wake)  # woken late: on the grid it kept
+    read = cols["read_us"][sl] * 1e-6
+    sampled = t + wake + 0.5 * read
+    time_s = sampled - sampled[0]
+    delay = (0.5 * read + (cols["control_us"][sl] + cols["safety_us"][sl]
+                           + 0.5 * cols["write_us"][sl]) * 1e-6)
+    held = np.maximum(np.append(np.diff(time_s), dt), 0.0)  # an overrun may reorder them
+    return time_s, np.clip(delay, 0.0, 0.9 * held)
 
 
 def quantum_of(positions: np.ndarray) -> float:

@@ -89,9 +89,10 @@ class TestData:
     # (an overrun, skipped periods, a stale repeat while the load moves). None: all 1.
     weight: np.ndarray | None = None
     # The command reaches the valve this long after the position was sampled (the I/O
-    # path: half the read, control, safety, half the write), below one period. 0 for the
-    # in-process plant, which applies each command from the sample on.
-    delay_s: float = 0.0
+    # path: half the read, control, safety, half the write), below one period: one figure,
+    # or one per sample. 0 for the in-process plant, which applies each command from the
+    # sample on.
+    delay_s: float | np.ndarray = 0.0
 
     @property
     def n(self) -> int:
@@ -102,10 +103,16 @@ class TestData:
         return self.time_s if self.time_s is not None else np.arange(self.n) * self.dt_s
 
     def steps_s(self) -> list[float]:
-        """How long each sample's command was held."""
+        """From each sample to the next."""
         if self.time_s is None:
             return [self.dt_s] * self.n
         return np.append(np.diff(self.time_s), self.dt_s).tolist()
+
+    def delays_s(self) -> list[float]:
+        """From each sample to the moment its command reached the valve."""
+        if np.ndim(self.delay_s) == 0:
+            return [float(self.delay_s)] * self.n
+        return np.asarray(self.delay_s, dtype=float).tolist()
 
 
 @dataclass(frozen=True)
@@ -128,9 +135,9 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
                       i_fs_a=params.i_fs, tau_s=params.tau)
     out = [0.0] * test.n
     step = plant.step
-    d = test.delay_s
     u_prev = 0.0  # the load was at rest at 0 V
-    for k, (u, h) in enumerate(zip(test.u_v.tolist(), test.steps_s(), strict=True)):
+    for k, (u, h, d) in enumerate(zip(test.u_v.tolist(), test.steps_s(), test.delays_s(),
+                                      strict=True)):
         out[k] = plant.position_m
         if 0.0 < d < h:
             step(u_prev, d)  # the previous command until this one arrives

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ehss_rt.identify.fit import FitResult, TestData
+from ehss_rt.plant.params import IDENTIFIED_MARK
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_]*)\s*=\s*(?P<value>[^#]*?)\s*"
                    r"(?:#\s*(?P<comment>.*))?$")
@@ -34,7 +35,7 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
     """The prior parameter file, line for line, with the fitted values replaced and every
     value's source said: ``fitted: v +- se`` or ``carried over from <prior>``."""
     lines = [
-        "# Physical parameters of the EHSS rig, SI units throughout: IDENTIFIED by",
+        f"# Physical parameters of the EHSS rig, {IDENTIFIED_MARK}",
         f"# `ehss-rt identify` on {date} from {len(recordings)} open-loop test recordings:",
         *[f"#   {Path(r).name}" for r in recordings],
         "# Fitted values carry their standard error (from the Jacobian); the others are carried",

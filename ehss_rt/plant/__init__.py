@@ -14,6 +14,7 @@ from ehss_rt.plant.params import (
     PlantParams,
     coefficient_intervals,
     compare_intervals,
+    identified_by,
     load_params,
     params_from_mapping,
 )
@@ -25,9 +26,11 @@ __all__ = [
     "PAPER_INTERVALS",
     "PLANT_DEFAULTS",
     "PlantParams",
+    "b0_from_plant_file",
     "coefficient_intervals",
     "compare_intervals",
     "format_model_report",
+    "identify_input_gain",
     "load_params",
     "make_plant",
     "override_params",
@@ -286,3 +289,24 @@ def identify_input_gain(plant_cfg: dict[str, Any] | None = None, base_dir: Path 
                 break
         gains.append(plant.velocity_mps / (sign * u_v))
     return 0.5 * (gains[0] + gains[1])
+
+
+def b0_from_plant_file(plant_cfg: dict[str, Any]) -> float:
+    """``controller.do.b0 = "from-plant-file"``: the input gain of the parameter file
+    configured as ``plant.parameters``, which must be one `ehss-rt identify` wrote (the rig's
+    own plant, not the shipped reconstruction). The same open-loop test as the identification
+    report's ``b0_mps_per_v``: that file, on the configured valve front end, no other override.
+    Raises ValueError (one line) for any other file or a gain that is not positive."""
+    base_dir = plant_cfg.get("_base_dir") or None
+    name = str(plant_cfg.get("parameters", PLANT_DEFAULTS["parameters"]))
+    path = config_path(name, Path(base_dir) if base_dir else None)
+    if identified_by(path) is None:
+        raise ValueError(f"controller.do.b0 = 'from-plant-file': plant.parameters = {name!r} "
+                         "was not written by `ehss-rt identify`; identify the rig's plant and "
+                         "configure that file, or set controller.do.b0")
+    b0 = identify_input_gain({"parameters": str(path),
+                              "front_end": plant_cfg.get("front_end", "amplifier")})
+    if not b0 > 0.0:
+        raise ValueError(f"controller.do.b0 = 'from-plant-file': the open-loop test on {name} "
+                         f"gives {b0:.3g} m/s/V, no gain both ways; set controller.do.b0")
+    return b0

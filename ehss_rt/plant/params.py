@@ -17,8 +17,13 @@ __all__ = [
     "coefficient_intervals",
     "compare_intervals",
     "load_params",
+    "identified_by",
+    "IDENTIFIED_MARK",
     "LAND_REL_TOL",
 ]
+
+#: The first line of a parameter file `ehss-rt identify` wrote ends with this.
+IDENTIFIED_MARK = "SI units throughout: IDENTIFIED by"
 
 
 @dataclass(frozen=True)
@@ -115,6 +120,20 @@ def load_params(name: str = "plant-paper.toml", base_dir: Path | str | None = No
     """Load a parameter file, resolved by ehss_rt.resources.config_path."""
     path = config_path(name, Path(base_dir) if base_dir is not None else None)
     return _read_params(str(path), path.stat().st_mtime_ns)
+
+
+def identified_by(path: Path) -> str | None:
+    """How the parameter file at ``path`` was identified (its second header line, e.g.
+    "`ehss-rt identify` on 2026-12-18 from 5 open-loop test recordings"), or None for a file
+    `ehss-rt identify` did not write."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            first, second = fh.readline(), fh.readline()
+    except (OSError, UnicodeDecodeError):
+        return None
+    if not first.rstrip().endswith(IDENTIFIED_MARK) or "`ehss-rt identify`" not in second:
+        return None
+    return second.lstrip("# ").rstrip().rstrip(":")
 
 
 @functools.lru_cache(maxsize=64)

@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.config import ConfigError
+from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError
 from ehss_rt.metrics import SETTLING_BAND
+from ehss_rt.plant import b0_from_plant_file
 from ehss_rt.runner import command_limit
 
 TRIP_NONE, TRIP_POSITION, TRIP_VELOCITY, TRIP_NOT_FINITE, TRIP_REFUSED = 0, 1, 2, 3, 4
@@ -450,6 +451,17 @@ def make_laws(cfgs: Sequence[dict[str, Any]]) -> tuple[Any, np.ndarray]:
     refused = np.zeros(n, dtype=bool)
     ctrl_cfgs = [cfg["controller"] for cfg in cfgs]
     if kind == "sta_do":
+        from_file: dict[str, float] = {}  # the identified file's b0, one test per file
+        for i, c in enumerate(ctrl_cfgs):
+            if c["do"]["b0"] == B0_FROM_PLANT_FILE:
+                plant_cfg = {**cfgs[i]["plant"], "_base_dir": cfgs[i].get("_base_dir", "")}
+                key = f"{plant_cfg['_base_dir']}|{plant_cfg.get('parameters')}"
+                if key not in from_file:
+                    try:
+                        from_file[key] = b0_from_plant_file(plant_cfg)
+                    except ValueError as exc:
+                        raise ConfigError(str(exc)) from None
+                ctrl_cfgs[i] = {**c, "do": {**c["do"], "b0": from_file[key]}}
         need = [i for i, c in enumerate(ctrl_cfgs) if c["do"]["b0"] is None]
         if need:
             b0 = identify_input_gain([cfgs[i] for i in need])

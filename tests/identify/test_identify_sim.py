@@ -124,3 +124,39 @@ def test_inside_the_box_from_recordings_offline(tmp_path: Path) -> None:
     assert out["source"] == "recordings" and "tests_wall_s" not in out
     check_recovered(out, truth)
     assert out["fit"]["step+2"]["used"] == "holdout" and out["fit"]["step+2"]["nrmse"] < 0.05
+
+
+def _speed_per_volt(params_file: Path, u_v: float = 1.5) -> float:
+    """An independent open-loop test of b0's definition: the load's speed after 1 s at +-u_v
+    from mid-stroke, per volt, averaged over both signs (the plant stepped directly)."""
+    from ehss_rt.plant import FullPlant
+
+    params = load_params(str(params_file))
+    gains = []
+    for sign in (1.0, -1.0):
+        plant = FullPlant(params, initial_position_m=0.15, i_fs_a=params.i_fs,
+                          tau_s=params.tau)
+        for _ in range(1000):
+            plant.step(sign * u_v, 1e-3)
+        gains.append(plant.velocity_mps / (sign * u_v))
+    return 0.5 * sum(gains)
+
+
+def test_b0_from_the_identified_plant_file(corner) -> None:
+    """controller.do.b0 = "from-plant-file" takes the identified file's gain (the report's
+    b0), which is the true plant's to within the fit's few per cent; the shipped
+    reconstruction is not an identified file and is refused, on the bench and on hardware."""
+    d, _, out, _ = corner
+    proc = run_cli("run", "--clock", "virtual", "--json", "--no-plot", "--set",
+                   "loop.duration_s=2", "--set", "controller.do.b0=from-plant-file",
+                   "--set", "plant.parameters=id.toml", cwd=d, check=True)
+    header, _ = read_recording(d / json.loads(proc.stdout)["recording"])
+    b0 = header["controller_resolved"]["do"]["b0"]
+    assert b0 == pytest.approx(out["b0_mps_per_v"], rel=1e-9)
+    assert b0 == pytest.approx(_speed_per_volt(d / "truth.toml"), rel=0.05)
+    for config in ("bench-sim.toml", "rig-modbus.toml"):
+        bad = run_cli("dry-run", config, "--set", "controller.do.b0=from-plant-file",
+                      cwd=d, timeout=60)
+        assert bad.returncode == 2, bad.stderr
+        (line,) = bad.stderr.strip().splitlines()
+        assert "not written by `ehss-rt identify`" in line
