@@ -26,7 +26,7 @@ class RealTimePlant:
         self.period_ns = int(1e9 / (rate_hz or cfg["loop"]["rate_hz"]))
         self.lock = threading.Lock()
         self.commands_received: list[tuple[float, float, bool]] = []  # (t_s, volts, enabled)
-        self._last_ns = 0  # the plant's state is at this monotonic time (under the lock)
+        self._last_ns = time.monotonic_ns()  # the plant's state is at this time (the lock's)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="plant", daemon=True)
 

@@ -49,18 +49,16 @@ def write_perturbed(path: Path, factors: dict[str, float]) -> dict[str, float]:
     return {k: v * factors.get(k, 1.0) for k, v in truth.items()}
 
 
-def check_recovered(out: dict, truth: dict[str, float], tol: float = 0.05,
-                    wider: dict[str, float] | None = None) -> None:
-    """Every parameter the report calls identifiable within tol of the truth (``wider``: a
-    larger tolerance for some), the three the tests must determine among them, and the flow
-    gain i_fs^2 omega (what the data fix of the pair they cannot split) within tol too."""
+def check_recovered(out: dict, truth: dict[str, float], tol: float = 0.05) -> None:
+    """Every parameter the report calls identifiable within tol of the truth, the three the
+    tests must determine among them, and the flow gain i_fs^2 omega (what the data fix of the
+    pair they cannot split) within tol too."""
     params = out["parameters"]
     for name in FITTED:
         p = params[name]
         assert p["source"] == "fitted" and p["stderr"] is not None
         if p["identifiable"]:
-            limit = (wider or {}).get(name, tol)
-            assert abs(p["value"] / truth[name] - 1.0) < limit, (name, p, truth[name])
+            assert abs(p["value"] / truth[name] - 1.0) < tol, (name, p, truth[name])
     for name in ("beta", "b_l", "tau"):
         assert params[name]["identifiable"], name
     flow = out["combinations"]["i_fs^2*omega"]["value"]

@@ -24,9 +24,9 @@ def test_modbus_tcp_hil_recovers_the_servers_plant(tmp_path: Path) -> None:
                    "--set", "safety.velocity_max_mps=2.0", cwd=tmp_path, check=True,
                    timeout=400)
     out = json.loads(proc.stdout)
-    # At 200 Hz through Modbus TCP the flow gain and b_l land within 5 % run after run; beta
-    # and tau spread by about +-6 % between runs (timing of the asynchronous server, a lag of
-    # 3 samples): 10 % for those two (docs/identification.md).
-    check_recovered(out, truth, wider={"beta": 0.10, "tau": 0.10})
+    # The 5 %, as on the simulated plant: with each sample's time and its command's
+    # arrival taken from the recorded I/O timing, 8 runs landed within 1 % (one with both
+    # cores loaded); docs/identification.md.
+    check_recovered(out, truth)
     assert out["fit"]["step+2"]["used"] == "holdout" and out["fit"]["step+2"]["nrmse"] < 0.05
     assert all(r["trip"] is None for r in out["runs"])
