@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.identify.data import load_test
-from ehss_rt.identify.fit import DEFAULT_FIT, FitSpec, fit, nrmse, simulate, vaf
+from ehss_rt.identify.fit import DEFAULT_FIT, LINEAR_FIT, FitSpec, fit, nrmse, simulate, vaf
 from ehss_rt.identify.schedule import check_schedule, format_plan, load_schedule
 from ehss_rt.plant.params import PlantParams, load_params
 from ehss_rt.resources import config_path
@@ -47,9 +47,13 @@ def parse_bounds(items: Sequence[str]) -> dict[str, tuple[float, float]]:
             lo, hi = float(lo_s), float(hi_s)
         except ValueError:
             raise ConfigError(f"--bound {item!r}: expected NAME=LO:HI") from None
-        if not (math.isfinite(lo) and math.isfinite(hi)) or not 0.0 < lo < hi:
-            raise ConfigError(f"--bound {item!r}: the bound is empty (needs 0 < LO < HI)")
-        out[name.strip()] = (lo, hi)
+        name = name.strip()
+        floor = 0.0 if name in LINEAR_FIT else None  # 0 is a value these two may take
+        if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi or (
+                lo < 0.0 if floor is not None else lo <= 0.0):
+            need = "0 <= LO < HI" if floor is not None else "0 < LO < HI"
+            raise ConfigError(f"--bound {item!r}: the bound is empty (needs {need})")
+        out[name] = (lo, hi)
     return out
 
 

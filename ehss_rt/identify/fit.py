@@ -50,6 +50,16 @@ BOUND_FACTORS = {"i_fs": 1.5}
 #: Prior standard deviation in log space (a factor e either way): weak on purpose.
 PRIOR_SIGMA_LOG = 1.0
 
+#: Fitted on a linear scale, not in log space: their prior is 0 (none), which no factor
+#: moves. name -> (scale: one unit of the fit's coordinate and the prior's standard deviation,
+#: the default search box). Coulomb friction: A_a p_s is 3.8 kN; a sealed 40 mm cylinder
+#: drags some 50..300 N. Dead band: a zero-lap valve has none, an overlapped spool a few
+#: per cent of its 10 V range.
+LINEAR_FIT: dict[str, tuple[float, tuple[float, float]]] = {
+    "f_c": (200.0, (0.0, 1000.0)),
+    "u_db": (0.5, (0.0, 2.0)),
+}
+
 #: The RK4 step used by the fit's simulation: the plant's own default substep is 0.25 ms; at
 #: 1 ms the load position differs by ~1e-10 m over a 20 s pulse (see plant/full.py), far
 #: below any transmitter's resolution, and the fit runs 3.4x faster.
@@ -128,6 +138,7 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
              front_end: str = "amplifier") -> np.ndarray:
     """The model's load position at every sample of ``test``, from rest at its start."""
     dt = test.dt_s
+    # FullPlant shortens this where Coulomb friction is stiff (COULOMB_H_LAMBDA)
     substeps = max(1, math.ceil(dt / FIT_STEP_S - 1e-9))
     x0 = min(max(test.x0_m, 0.0), params.stroke)
     plant = FullPlant(params, front_end=front_end, substeps=substeps, nominal_dt_s=dt,
@@ -152,7 +163,8 @@ class Problem:
     """theta = [log(p / p_prior) for each fitted p] + [p2 fraction of each test], except that
     with both i_fs and omega fitted, omega's coordinate is the log of the flow gain
     i_fs^2 omega: the data fix that one, and the search no longer crawls along the valley
-    where i_fs^2 omega is constant. ``A`` maps theta's global part to log(p / p_prior)."""
+    where i_fs^2 omega is constant. ``A`` maps theta's global part to log(p / p_prior).
+    A parameter of ``LINEAR_FIT`` has (p - p_prior) / scale as its coordinate instead."""
 
     def __init__(self, prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
                  progress: Callable[[str], None] | None = None) -> None:
@@ -163,8 +175,18 @@ class Problem:
         self.progress = progress
         values = prior.as_dict()
         self.p0 = np.array([values[n] for n in self.names])
+        self.linear = np.array([n in LINEAR_FIT for n in self.names], dtype=bool)
+        self.scale = np.array([LINEAR_FIT[n][0] if n in LINEAR_FIT else 1.0
+                               for n in self.names])
         lo, hi = [], []
         for name, p in zip(self.names, self.p0, strict=True):
+            if name in LINEAR_FIT:
+                scale, box = LINEAR_FIT[name]
+                b_lo, b_hi = spec.bounds.get(name, box)
+                b_lo, b_hi = min(b_lo, p), max(b_hi, p)  # the prior lies inside its box
+                lo.append((b_lo - p) / scale)
+                hi.append((b_hi - p) / scale)
+                continue
             f = BOUND_FACTORS.get(name, DEFAULT_BOUND_FACTOR)
             b_lo, b_hi = spec.bounds.get(name, (p / f, p * f))
             lo.append(math.log(b_lo / p))
@@ -193,8 +215,13 @@ class Problem:
         """log(p / p_prior), kept inside the box (the flow coordinate's box is wider)."""
         return np.clip(self.A @ theta[: self.n_global], self.orig_lower, self.orig_upper)
 
+    def values_at(self, coords: np.ndarray) -> np.ndarray:
+        """Plant values from coordinates in plant order (log ratio, or linear steps)."""
+        return np.where(self.linear, self.p0 + self.scale * coords,
+                        self.p0 * np.exp(np.where(self.linear, 0.0, coords)))
+
     def params_at(self, theta: np.ndarray) -> PlantParams:
-        values = self.p0 * np.exp(self.log_params(theta))
+        values = self.values_at(self.log_params(theta))
         return replace(self.prior, **{n: float(v) for n, v in zip(self.names, values,
                                                                    strict=True)})
 
@@ -323,6 +350,8 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
     corr_g = cov / np.outer(np.where(sd > 0, sd, 1.0), np.where(sd > 0, sd, 1.0))
     params = prob.params_at(theta)
     values = {n: getattr(params, n) for n in prob.names}
+    # d p = p d(log p), or scale d theta on a linear coordinate
+    slope = np.where(prob.linear, prob.scale, [abs(values[n]) for n in prob.names])
     worst: tuple[str, str, float] | None = None
     for a in range(g):
         for b in range(a + 1, g):
@@ -333,7 +362,7 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
     stderr, ident = {}, {}
     prior_var = PRIOR_SIGMA_LOG ** 2
     for i, n in enumerate(prob.names):
-        stderr[n] = float(values[n] * sd[i])  # d p = p d(log p)
+        stderr[n] = float(slope[i] * sd[i])
         shrink = prior_var / max(float(var[i]), 1e-300)
         strongly = any(abs(corr_g[i, j]) > CORR_LIMIT for j in range(g) if j != i)
         ident[n] = bool(shrink >= IDENT_SHRINK and not strongly)
@@ -367,9 +396,9 @@ def _combinations(names: Sequence[str], theta: np.ndarray, cov: np.ndarray,
     out: dict[str, dict[str, float]] = {}
     if "i_fs" in names and "omega" in names:
         w = np.zeros(len(names))
-        w[list(names).index("i_fs")] = 2.0
-        w[list(names).index("omega")] = 1.0
-        log_v = float(w @ (theta + np.log(p0)))
+        i, o = list(names).index("i_fs"), list(names).index("omega")
+        w[i], w[o] = 2.0, 1.0
+        log_v = 2.0 * (theta[i] + math.log(p0[i])) + theta[o] + math.log(p0[o])
         sd = math.sqrt(max(float(w @ cov @ w), 0.0))
         value = math.exp(log_v)
         out["i_fs^2*omega"] = {"value": value, "stderr": value * sd, "unit": "A^2 m"}

@@ -42,10 +42,16 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
         f"# over from {prior_name}. A fitted value marked 'not identifiable' was not determined",
         "# by these tests (see the report's correlations); it stays near the prior.",
         "#",
-        "# Every key is required and no other key is accepted (ehss_rt.plant.params.load_params).",
+        "# Every key is required but f_c and u_db, and no other key is accepted",
+        "# (ehss_rt.plant.params).",
     ]
     body_started = False
-    for line in prior_text.splitlines():
+    body = prior_text.splitlines()
+    absent = [k for k in fit.values if not any(_key_of(ln) == k for ln in body)]
+    if absent:  # fitted, but the prior file leaves it out (an optional key)
+        body += ["", "# --- fitted here, absent from the prior file ---"]
+        body += [f"{k} = 0.0  # [{OPTIONAL_UNITS.get(k, '-')}]" for k in absent]
+    for line in body:
         m = _LINE.match(line)
         if not m:
             if body_started:
@@ -73,6 +79,15 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
             new = _pad(line.split("#")[0].rstrip()) + f"# {unit}carried over from {prior_name}"
         lines.append(new)
     return "\n".join(lines) + "\n"
+
+
+#: Units of the parameter file's optional keys (ehss_rt.plant.params.OPTIONAL_KEYS).
+OPTIONAL_UNITS = {"f_c": "N", "u_db": "V"}
+
+
+def _key_of(line: str) -> str | None:
+    m = _LINE.match(line)
+    return m.group("key") if m else None
 
 
 def _pad(assignment: str) -> str:

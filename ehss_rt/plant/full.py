@@ -70,6 +70,24 @@ DP_REG_PA = 1000.0
 # The DHZO reference input range: i_ref = i_fs * u / 10 V, saturating at +/-10 V.
 AMP_INPUT_LIMIT_V = 10.0
 
+#: Coulomb friction f_c sign(v) is smoothed as f_c v / (|v| + COULOMB_V_MPS): a sign function
+#: would make the load equation discontinuous at rest, which a fixed-step RK4 cannot
+#: integrate. At 5 mm/s the force is half f_c, at 50 mm/s (a slow move) 91 %. Its slope at
+#: rest, f_c / (COULOMB_V_MPS m_l), is a stiff mode: the substep is shortened to keep
+#: h f_c / (COULOMB_V_MPS m_l) <= COULOMB_H_LAMBDA (RK4 is stable to 2.78 on the real axis).
+COULOMB_V_MPS = 0.005
+COULOMB_H_LAMBDA = 1.5
+
+
+def dead_band(u: float, band_v: float) -> float:
+    """The valve's dead band, referred to its input: nothing within +-band_v, the command less
+    band_v beyond it (a spool overlap the amplifier does not compensate)."""
+    if u > band_v:
+        return u - band_v
+    if u < -band_v:
+        return u + band_v
+    return 0.0
+
 
 class FullPlant:
     """The 7-state model. Hot path: plain floats, no allocation per substep."""
@@ -142,6 +160,9 @@ class FullPlant:
         self.pressure_dynamics = pressure_dynamics
         self._inv_h_max = substeps / self.nominal_dt_s
         p = params
+        if p.f_c > 0.0:  # the friction's stiff mode at rest sets a shorter substep
+            self._inv_h_max = max(self._inv_h_max,
+                                  p.f_c / (COULOMB_V_MPS * p.m_l * COULOMB_H_LAMBDA))
         n2 = p.N * p.N
         # Constants of the right-hand side, grouped once so step() reads them into locals.
         self._c = (
@@ -170,6 +191,8 @@ class FullPlant:
             # 22: Eq. 14's beta, or -beta for Eq. 17/22d as printed: with p1 by Eq. 13,
             # d(p1 - n p2)/dt equals Eq. 17 exactly when chamber 2 runs Eq. 14 negated.
             p.beta if pressure_dynamics == "chambers" else -p.beta,
+            p.f_c / p.m_l,  # 23: Coulomb friction / m_l
+            p.u_db,  # 24: valve dead band, V
         )
         self.reset()
 
@@ -214,9 +237,11 @@ class FullPlant:
         step() inlines exactly this; tests/plant checks that the two agree.
         """
         (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, _, _, beta2) = self._c  # fmt: skip
+         inv_ml, kamp, inv_tau, _, _, beta2, fcm, udb) = self._c  # fmt: skip
         signed = self._signed
         i, xs, vs, p1, p2, xl, vl = state
+        if udb:
+            u = dead_band(u, udb)
         rl = r2 - r1 * xs  # Eq. 2
         if self._amp:
             if u > AMP_INPUT_LIMIT_V:
@@ -238,6 +263,8 @@ class FullPlant:
         dp1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
         dp2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14 (negated: Eq. 17)
         dvl = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 19-20
+        if fcm:
+            dvl -= fcm * vl / (abs(vl) + COULOMB_V_MPS)  # Coulomb friction (not the paper's)
         return (di, vs, dvs, dp1, dp2, vl, dvl)
 
     def step(self, valve_volts: float, dt_s: float) -> None:
@@ -249,11 +276,12 @@ class FullPlant:
         hh = 0.5 * h
         h6 = h / 6.0
         (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, xsmax, stroke, beta2) = self._c  # fmt: skip
+         inv_ml, kamp, inv_tau, xsmax, stroke, beta2, fcm, udb) = self._c  # fmt: skip
         sqrt = math.sqrt
         amp = self._amp
         signed = self._signed
-        u = valve_volts
+        u = dead_band(valve_volts, udb) if udb else valve_volts
+        vc = COULOMB_V_MPS
         if amp:
             if u > AMP_INPUT_LIMIT_V:
                 u = AMP_INPUT_LIMIT_V
@@ -289,6 +317,8 @@ class FullPlant:
             k1p1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
             k1p2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
             k1a = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
+            if fcm:
+                k1a -= fcm * vl / (abs(vl) + vc)
             k1x = vs
             k1l = vl
             # ---- stage 2 at y + h/2 k1
@@ -317,6 +347,8 @@ class FullPlant:
             k2p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
             k2p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k2a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
+            if fcm:
+                k2a -= fcm * svl / (abs(svl) + vc)
             k2x = svs
             k2l = svl
             # ---- stage 3 at y + h/2 k2
@@ -345,6 +377,8 @@ class FullPlant:
             k3p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
             k3p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k3a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
+            if fcm:
+                k3a -= fcm * svl / (abs(svl) + vc)
             k3x = svs
             k3l = svl
             # ---- stage 4 at y + h k3
@@ -373,6 +407,8 @@ class FullPlant:
             k4p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
             k4p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
             k4a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
+            if fcm:
+                k4a -= fcm * svl / (abs(svl) + vc)
             # k4x = svs and k4l = svl are used directly below.
             # ---- combine
             i += h6 * (k1i + 2.0 * (k2i + k3i) + k4i)

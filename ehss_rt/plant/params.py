@@ -55,6 +55,10 @@ class PlantParams:
     v_p2: float  # m^3
     i_fs: float  # A
     tau: float  # s
+    # Not in the paper's model (0 = none): what `ehss-rt identify --fit ...,f_c,u_db` can
+    # find on a rig. Optional in a parameter file.
+    f_c: float = 0.0  # N, Coulomb friction of the load (smoothed, see plant/full.py)
+    u_db: float = 0.0  # V, the valve's dead band, referred to its input
 
     @property
     def A_a(self) -> float:
@@ -77,15 +81,22 @@ class PlantParams:
 
 _FIELD_NAMES: tuple[str, ...] = tuple(f.name for f in fields(PlantParams))
 
+#: Keys a parameter file may leave out, with the value they then take.
+OPTIONAL_KEYS: dict[str, float] = {"f_c": 0.0, "u_db": 0.0}
+
 # Names whose value must be strictly positive for the model to make sense (a zero mass,
 # volume or time constant would divide by zero in the plant).
-_POSITIVE = frozenset(_FIELD_NAMES)
+_POSITIVE = frozenset(_FIELD_NAMES) - set(OPTIONAL_KEYS)
 
 
 def _validate(p: PlantParams, source: str) -> None:
     for name in _POSITIVE:
         if not getattr(p, name) > 0.0:
             raise ValueError(f"{source}: parameter '{name}' must be > 0, got {getattr(p, name)}")
+    if not (0.0 <= p.f_c < math.inf):
+        raise ValueError(f"{source}: parameter 'f_c' must be >= 0, got {p.f_c}")
+    if not 0.0 <= p.u_db < 10.0:
+        raise ValueError(f"{source}: parameter 'u_db' must lie in [0, 10) V, got {p.u_db}")
     if p.rod >= p.bore:
         raise ValueError(f"{source}: parameter 'rod' must be smaller than 'bore'")
     # Eq. 14: v2 = v_f - A_b x_l must stay positive up to the end stop.
@@ -106,6 +117,9 @@ def params_from_mapping(data: dict[str, Any], source: str = "parameters") -> Pla
     values: dict[str, float] = {}
     for name in _FIELD_NAMES:
         if name not in data:
+            if name in OPTIONAL_KEYS:
+                values[name] = OPTIONAL_KEYS[name]
+                continue
             raise ValueError(f"{source}: missing parameter key '{name}'")
         v = data[name]
         if isinstance(v, bool) or not isinstance(v, int | float):

@@ -30,6 +30,7 @@ import numpy as np
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError
 from ehss_rt.metrics import SETTLING_BAND
 from ehss_rt.plant import b0_from_plant_file
+from ehss_rt.plant.full import COULOMB_V_MPS
 from ehss_rt.runner import command_limit
 
 TRIP_NONE, TRIP_POSITION, TRIP_VELOCITY, TRIP_NOT_FINITE, TRIP_REFUSED = 0, 1, 2, 3, 4
@@ -125,12 +126,15 @@ class _Rk4Batch:
     def _limit(self, x: np.ndarray) -> None:
         raise NotImplementedError
 
+    def _input(self, u: np.ndarray) -> np.ndarray:
+        return u
+
     def step(self, u: np.ndarray, dt_s: float) -> None:
         nsub = int(dt_s * self.inv_h_max - 1e-6) + 1
         h = dt_s / nsub
         hh = 0.5 * h
         h6 = h / 6.0
-        iref = self.c[self.KAMP] * np.clip(u, -10.0, 10.0)  # the amplifier's input range
+        iref = self.c[self.KAMP] * np.clip(self._input(u), -10.0, 10.0)  # the amplifier's range
         x = self.x
         k1, k2, k3, k4 = self.k
         y = self.stage
@@ -159,6 +163,14 @@ class FullBatch(_Rk4Batch):
 
     n_states = 7
     KAMP = 18
+
+    def __init__(self, plants: Sequence[Any]) -> None:
+        super().__init__(plants)
+        # The plant's own substep (shorter where Coulomb friction is stiff), the shortest
+        # of any point's: the batch steps all points alike.
+        self.inv_h_max = max(p._inv_h_max for p in plants)
+        self.friction = bool(np.any(self.c[23] > 0.0))
+        self.dead_band = bool(np.any(self.c[24] > 0.0))
 
     @property
     def position(self) -> np.ndarray:
@@ -190,6 +202,15 @@ class FullBatch(_Rk4Batch):
         out[4] = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
         out[5] = vl
         out[6] = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
+        if self.friction:  # Coulomb friction, smoothed as FullPlant smooths it
+            out[6] -= c[23] * vl / (np.abs(vl) + COULOMB_V_MPS)
+
+    def _input(self, u: np.ndarray) -> np.ndarray:
+        """FullPlant's dead band on the valve's input."""
+        if not self.dead_band:
+            return u
+        band = self.c[24]
+        return np.where(u > band, u - band, np.where(u < -band, u + band, 0.0))
 
     def _limit(self, x: np.ndarray) -> None:
         c = self.c

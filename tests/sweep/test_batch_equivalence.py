@@ -90,6 +90,22 @@ def test_batch_matches_scalar_loop(model: str, kind: str) -> None:
             _close(m.get(name), float(batch[name][j]), f"point {j} {name}")
 
 
+def test_batch_matches_scalar_with_friction_and_dead_band() -> None:
+    """The plant file's optional Coulomb friction and valve dead band (not the paper's), on
+    both sides of the twin; one point without them shares the batch (its substep then is the
+    stiffest point's)."""
+    points = _points("full", "sta_do", 3, seed=7)
+    for p, f_c, u_db in zip(points, (150.0, 60.0, 0.0), (0.3, 0.0, 0.0), strict=True):
+        p["plant.params.f_c"] = f_c
+        p["plant.params.u_db"] = u_db
+    cfgs = [point_config(BASE, p) for p in points]
+    batch = simulate(cfgs)
+    for j, cfg in enumerate(cfgs):
+        m = run(cfg).metrics
+        for name in METRICS:
+            _close(m.get(name), float(batch[name][j]), f"point {j} {name}")
+
+
 def test_trip_semantics_match() -> None:
     """A tight speed limit trips the fast laws: kind, time and the metrics before it."""
     points = []
