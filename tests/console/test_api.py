@@ -92,7 +92,7 @@ def test_token_from_environment_and_refused_while_tripped(live_run, tmp_path):
     # the tail keeps the loop (and the console) up long enough to ask.
     run = live_run(clock="real", rate_hz=200.0, token=None,
                    env={"EHSS_RT_CONSOLE_TOKEN": f"envop:{SECRET}"},
-                   extra=["--set", "safety.position_max_m=0.1", "--set", "safety.tail_s=20"])
+                   extra=["--set", "safety.position_max_m=0.1", "--set", "safety.tail_s=6"])
     assert not any("console token:" in line for line in run.stderr)  # given, not generated
     run.wait_for(lambda s: s["state"] == "tripped", timeout_s=90, what="the trip")
     status, body = run.get("/api/status")
