@@ -80,7 +80,11 @@ PLANT = {
                          min=0.0, min_exclusive=True)
                for name in ("N", "R1", "R2", "R", "i_rated", "m_s", "b", "k", "x_s_max", "bore",
                             "rod", "stroke", "m_l", "b_l", "p_s", "beta", "c_d", "rho", "omega",
-                            "v_i", "v_f", "v_p1", "v_p2", "i_fs", "tau")},
+                            "v_i", "v_f", "v_p1", "v_p2", "i_fs", "tau")}
+    | {"f_c": Key(float, None, "Coulomb friction of the load (not the paper's; 0 = none)", "N",
+                  optional=True, min=0.0),
+       "u_db": Key(float, None, "valve dead band at its input (not the paper's; 0 = none)", "V",
+                   optional=True, min=0.0, max=9.99)},
     "a": {f"a{k}": Key(float, None, "interval-model coefficient (replaces the box's pick)",
                        optional=True) for k in range(1, 11)},
 }

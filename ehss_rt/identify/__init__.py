@@ -19,7 +19,16 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.identify.data import load_test
-from ehss_rt.identify.fit import DEFAULT_FIT, LINEAR_FIT, FitSpec, fit, nrmse, simulate, vaf
+from ehss_rt.identify.fit import (
+    DEFAULT_FIT,
+    LINEAR_FIT,
+    NOT_FITTED,
+    FitSpec,
+    fit,
+    nrmse,
+    simulate,
+    vaf,
+)
 from ehss_rt.identify.schedule import check_schedule, format_plan, load_schedule
 from ehss_rt.plant.params import PlantParams, load_params
 from ehss_rt.resources import config_path
@@ -70,6 +79,9 @@ def _fit_spec(prior: PlantParams, names: Sequence[str] | None,
             raise ConfigError(f"--bound {n}: not a fitted parameter (--fit {','.join(chosen)})")
     if len(set(chosen)) != len(chosen):
         raise ConfigError("--fit: a parameter is named twice")
+    for n in chosen:
+        if n in NOT_FITTED:
+            raise ConfigError(f"--fit {n}: {NOT_FITTED[n]}")
     return FitSpec(names=chosen, bounds=dict(bounds), front_end=front_end)
 
 

@@ -4,7 +4,9 @@ Each test is simulated from its recorded start (the load at rest at the position
 before the excitation) with the recorded command held between samples, exactly as the valve
 held it, and compared with the recorded position sample by sample. The parameters are fitted in
 log space (a relative step means the same for 1e7 Pa and 1e-2 s) with
-``scipy.optimize.least_squares``: bounded (trf), scaled (``x_scale``), with a robust loss
+``scipy.optimize.least_squares``: bounded (trf), scaled by the Jacobian's column norms
+(``x_scale="jac"``: a fixed scale left the search crawling along the hydraulic mode's
+beta-b_l-tau valley until ``max_nfev``; with it, 44 Jacobians to converge), with a robust loss
 (soft L1 beyond three noise standard deviations: one bad sample does not pull the fit).
 
 Residuals are in units of the sensor's noise standard deviation (measured on the rest before
@@ -52,12 +54,18 @@ PRIOR_SIGMA_LOG = 1.0
 
 #: Fitted on a linear scale, not in log space: their prior is 0 (none), which no factor
 #: moves. name -> (scale: one unit of the fit's coordinate and the prior's standard deviation,
-#: the default search box). Coulomb friction: A_a p_s is 3.8 kN; a sealed 40 mm cylinder
-#: drags some 50..300 N. Dead band: a zero-lap valve has none, an overlapped spool a few
-#: per cent of its 10 V range.
+#: the default search box). The valve's dead band: a zero-lap valve has none, an overlapped
+#: spool a few per cent of its 10 V range.
 LINEAR_FIT: dict[str, tuple[float, tuple[float, float]]] = {
-    "f_c": (200.0, (0.0, 1000.0)),
     "u_db": (0.5, (0.0, 2.0)),
+}
+
+#: Plant parameters the fit refuses, with why (one line each).
+NOT_FITTED = {
+    "f_c": "Coulomb friction is simulated (plant file key f_c) but not identified: a load "
+           "coming to rest with it holds, or slowly creeps off, a pressure imbalance up to f_c, "
+           "and the fit starts each test from rest with the forces balanced; measure it (the "
+           "pressure difference that just moves the load, times the area) and set f_c",
 }
 
 #: The RK4 step used by the fit's simulation: the plant's own default substep is 0.25 ms; at
@@ -309,12 +317,11 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
     def jac(theta: np.ndarray) -> np.ndarray:
         return prob.jacobian(theta, cache.get(theta.tobytes()))
 
-    x_scale = np.concatenate([np.full(prob.n_global, 0.3),
-                              np.full(len(theta := prob.start()) - prob.n_global, 0.2)])
+    theta = prob.start()
     res = None
     for _ in range(2):
         res = least_squares(fun, theta, jac=jac, bounds=(prob.lower, prob.upper), method="trf",
-                            x_scale=x_scale, loss="soft_l1", f_scale=ROBUST_F_SCALE,
+                            x_scale="jac", loss="soft_l1", f_scale=ROBUST_F_SCALE,
                             max_nfev=spec.max_nfev, xtol=1e-6, ftol=1e-5, gtol=1e-8)
         theta = res.x
         # Second pass: each test weighted by its own residual scale (robust: 1.4826 MAD), not

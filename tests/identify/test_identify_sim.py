@@ -160,3 +160,34 @@ def test_b0_from_the_identified_plant_file(corner) -> None:
         assert bad.returncode == 2, bad.stderr
         (line,) = bad.stderr.strip().splitlines()
         assert "not written by `ehss-rt identify`" in line
+
+
+def test_a_valve_dead_band_is_identified(tmp_path: Path) -> None:
+    """The optional dead band (not in the paper's model) fitted beside the rest, from a prior
+    file that predates the key (it is appended to the plant file, fitted)."""
+    truth = write_perturbed(tmp_path / "truth.toml", INSIDE)
+    text = (tmp_path / "truth.toml").read_text()
+    (tmp_path / "truth.toml").write_text(text.replace("\nu_db = 0.0 ", "\nu_db = 0.25 "))
+    truth["u_db"] = 0.25
+    old = "\n".join(ln for ln in load_text_of_shipped().splitlines()
+                    if not ln.startswith(("f_c =", "u_db =")))
+    (tmp_path / "old.toml").write_text(old + "\n")
+    sched = Path(__file__).with_name("hil-short.toml")
+    proc = run_cli("identify", "--clock", "virtual", "--schedule", str(sched), "--json",
+                   "--out", "id.toml", "--no-plot", "--set", "plant.parameters=truth.toml",
+                   "--prior", "old.toml", "--fit", "beta,omega,b_l,i_fs,tau,u_db",
+                   *TRANSMITTER, cwd=tmp_path, check=True)
+    out = json.loads(proc.stdout)
+    check_recovered(out, truth)
+    db = out["parameters"]["u_db"]
+    assert db["identifiable"] and abs(db["value"] / 0.25 - 1.0) < 0.05, db
+    line = next(ln for ln in (tmp_path / "id.toml").read_text().splitlines()
+                if ln.startswith("u_db ="))
+    assert "fitted" in line
+    assert load_params(str(tmp_path / "id.toml")).u_db == pytest.approx(db["value"])
+
+
+def load_text_of_shipped() -> str:
+    from ehss_rt.resources import config_path
+
+    return config_path("plant-paper.toml").read_text()

@@ -1,0 +1,80 @@
+"""The plant file's optional Coulomb friction f_c and valve dead band u_db (not the paper's
+model): each checked against what it means physically, written out here, not against the
+plant's own constants."""
+
+from __future__ import annotations
+
+import random
+from dataclasses import replace
+
+import pytest
+
+from ehss_rt.plant import FullPlant
+from ehss_rt.plant.params import load_params, params_from_mapping
+
+P = load_params()
+
+
+def _steady_speed(params, u_v: float, seconds: float = 2.0) -> float:
+    plant = FullPlant(params, initial_position_m=0.15, i_fs_a=params.i_fs, tau_s=params.tau)
+    for _ in range(round(seconds * 1000)):
+        plant.step(u_v, 1e-3)
+    return plant.velocity_mps
+
+
+def test_a_command_inside_the_dead_band_moves_nothing_and_beyond_it_less_the_band() -> None:
+    band = replace(P, u_db=0.5)
+    assert _steady_speed(band, 0.45) == 0.0 and _steady_speed(band, -0.45) == 0.0
+    # beyond the band the valve sees u - 0.5 V: 2.5 V with the band is 2.0 V without it
+    assert _steady_speed(band, 2.5) == pytest.approx(_steady_speed(P, 2.0), rel=1e-9)
+    assert _steady_speed(band, -2.5) == pytest.approx(_steady_speed(P, -2.0), rel=1e-9)
+
+
+def test_coulomb_friction_costs_the_force_f_c_while_moving() -> None:
+    """At a steady speed v the load's force balance A_a p1 - A_b p2 = b_l v + f_c sgn(v): the
+    same speed as without friction needs the pressure difference f_c more. Equivalently, at a
+    given valve command friction lowers the speed; and a viscous friction raised by
+    f_c / v (the same force at that speed) lowers it as much, to within the smoothing."""
+    f_c = 150.0
+    v0 = _steady_speed(P, 3.0)
+    v_fric = _steady_speed(replace(P, f_c=f_c), 3.0)
+    assert 0.0 < v_fric < v0
+    smooth = v_fric / (abs(v_fric) + 0.005)  # the documented smoothing at that speed
+    v_visc = _steady_speed(replace(P, b_l=P.b_l + f_c * smooth / v_fric), 3.0)
+    assert v_fric == pytest.approx(v_visc, rel=2e-3)
+
+
+def test_friction_substep_is_stable_and_inline_rk4_matches_derivatives() -> None:
+    params = replace(P, f_c=300.0, u_db=0.2)
+    plant = FullPlant(params, substeps=1, nominal_dt_s=1e-4)
+    rng = random.Random(3)
+    h = 1e-4
+    f = plant.derivatives
+    for _ in range(50):
+        y = (rng.uniform(-0.2, 0.2), rng.uniform(1e-4, 2e-3), rng.uniform(-0.05, 0.05),
+             rng.uniform(0.1, 0.9) * P.p_s, rng.uniform(0.1, 0.9) * P.p_s,
+             rng.uniform(0.02, 0.28), rng.uniform(-0.02, 0.02))
+        u = rng.uniform(-3.0, 3.0)
+        k1 = f(y, u)
+        k2 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k1, strict=True)), u)
+        k3 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k2, strict=True)), u)
+        k4 = f(tuple(a + h * b for a, b in zip(y, k3, strict=True)), u)
+        want = [a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
+                for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)]
+        plant.set_state(y)
+        plant.step(u, h)
+        for got, exp, a in zip(plant.state(), want, y, strict=True):
+            assert got == pytest.approx(exp, rel=1e-12, abs=1e-12 * (abs(a) + 1e-9))
+    # a stiff friction at the default 1 kHz step: the substep shrinks, the load stays bounded
+    stiff = FullPlant(replace(P, f_c=2000.0), initial_position_m=0.15)
+    for k in range(2000):
+        stiff.step(5.0 if k < 500 else 0.0, 1e-3)
+        assert abs(stiff.velocity_mps) < 1.0
+
+
+def test_the_keys_are_optional_and_checked() -> None:
+    values = {k: v for k, v in P.as_dict().items() if k not in ("f_c", "u_db")}
+    assert params_from_mapping(values).f_c == 0.0
+    for bad in ({"f_c": -1.0}, {"u_db": 10.0}, {"u_db": -0.1}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            params_from_mapping({**values, **bad})
