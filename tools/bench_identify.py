@@ -65,6 +65,13 @@ def main() -> int:
             model_runs.append(time.perf_counter() - t0)
     model_s = statistics.median(model_runs)
     fit_s = statistics.median(r["fit_wall_s"] for r in runs)
+    shipped = load_params()
+    truth = {n: getattr(shipped, n) * CORNER.get(n, 1.0) for n in ("beta", "b_l", "tau")}
+    truth_flow = (shipped.i_fs * CORNER["i_fs"]) ** 2 * shipped.omega * CORNER["omega"]
+    errors = {n: [100.0 * (r["parameters"][n]["value"] / v - 1.0) for r in runs]
+              for n, v in truth.items()}
+    errors["i_fs^2*omega"] = [100.0 * (r["combinations"]["i_fs^2*omega"]["value"] / truth_flow
+                                       - 1.0) for r in runs]
     print(json.dumps({
         "clock": args.clock, "repeats": args.repeats,
         "tests_wall_s": statistics.median(r["tests_wall_s"] for r in runs),
@@ -75,6 +82,9 @@ def main() -> int:
         "baseline_one_model_run_s": model_s,
         "fit_in_model_runs": fit_s / model_s,
         "samples_fitted": sum(t.n for t in fitted),
+        "error_pct_worst": {n: max(v, key=abs) for n, v in errors.items()},
+        "holdout_nrmse_worst": max(f["nrmse"] for r in runs for f in r["fit"].values()
+                                   if f["used"] == "holdout"),
     }))
     return 0
 
