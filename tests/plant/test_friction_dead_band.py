@@ -4,7 +4,6 @@ plant's own constants."""
 
 from __future__ import annotations
 
-import random
 from dataclasses import replace
 
 import pytest
@@ -44,27 +43,9 @@ def test_coulomb_friction_costs_the_force_f_c_while_moving() -> None:
     assert v_fric == pytest.approx(v_visc, rel=2e-3)
 
 
-def test_friction_substep_is_stable_and_inline_rk4_matches_derivatives() -> None:
-    params = replace(P, f_c=300.0, u_db=0.2)
-    plant = FullPlant(params, substeps=1, nominal_dt_s=1e-4)
-    rng = random.Random(3)
-    h = 1e-4
-    f = plant.derivatives
-    for _ in range(50):
-        y = (rng.uniform(-0.2, 0.2), rng.uniform(1e-4, 2e-3), rng.uniform(-0.05, 0.05),
-             rng.uniform(0.1, 0.9) * P.p_s, rng.uniform(0.1, 0.9) * P.p_s,
-             rng.uniform(0.02, 0.28), rng.uniform(-0.02, 0.02))
-        u = rng.uniform(-3.0, 3.0)
-        k1 = f(y, u)
-        k2 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k1, strict=True)), u)
-        k3 = f(tuple(a + 0.5 * h * b for a, b in zip(y, k2, strict=True)), u)
-        k4 = f(tuple(a + h * b for a, b in zip(y, k3, strict=True)), u)
-        want = [a + h / 6.0 * (b1 + 2 * b2 + 2 * b3 + b4)
-                for a, b1, b2, b3, b4 in zip(y, k1, k2, k3, k4, strict=True)]
-        plant.set_state(y)
-        plant.step(u, h)
-        for got, exp, a in zip(plant.state(), want, y, strict=True):
-            assert got == pytest.approx(exp, rel=1e-12, abs=1e-12 * (abs(a) + 1e-9))
+def test_a_stiff_friction_shortens_the_substep_and_stays_stable() -> None:
+    """(The inline RK4 against derivatives() with f_c and u_db: tests/plant/test_plant_forms.py.)
+    2 kN of friction smoothed over 5 mm/s is a mode at 40 000 1/s, beyond RK4 at 0.25 ms."""
     # a stiff friction at the default 1 kHz step: the substep shrinks, the load stays bounded
     stiff = FullPlant(replace(P, f_c=2000.0), initial_position_m=0.15)
     for k in range(2000):

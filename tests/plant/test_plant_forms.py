@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import random
+from dataclasses import replace
 
 import pytest
 
@@ -77,12 +78,16 @@ def test_interval_force_is_23c_with_x1_squared_or_signed() -> None:
         assert a5 > 0 and a6 > 0
 
 
-@pytest.mark.parametrize(("force", "pressure"), [("paper", "chambers"), ("two_solenoid", "paper"),
-                                                  ("paper", "paper")])
-def test_inline_rk4_equals_rk4_on_derivatives_for_the_paper_forms(force: str,
-                                                                   pressure: str) -> None:
+@pytest.mark.parametrize(("force", "pressure", "extras"), [
+    ("paper", "chambers", {}), ("two_solenoid", "paper", {}), ("paper", "paper", {}),
+    # the plant file's optional Coulomb friction and valve dead band (not the paper's)
+    ("two_solenoid", "chambers", {"f_c": 300.0, "u_db": 0.2}),
+])
+def test_inline_rk4_equals_rk4_on_derivatives_for_the_paper_forms(force: str, pressure: str,
+                                                                   extras: dict) -> None:
     rng = random.Random(11)
-    plant = FullPlant(P, substeps=1, nominal_dt_s=1e-4, force=force, pressure_dynamics=pressure)
+    plant = FullPlant(replace(P, **extras), substeps=1, nominal_dt_s=1e-4, force=force,
+                      pressure_dynamics=pressure)
     h = 1e-4
     f = plant.derivatives
     for _ in range(100):
