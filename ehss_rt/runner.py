@@ -173,7 +173,8 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     limit = command_limit(cfg)
     controller_cfg = cfg["controller"]
     plant_cfg = {**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")}
-    if controller is None and controller_cfg["do"]["b0"] == B0_FROM_PLANT_FILE:
+    if (controller is None and controller_cfg["kind"] == "sta_do"
+            and controller_cfg["do"]["b0"] == B0_FROM_PLANT_FILE):
         from ehss_rt.plant import b0_from_plant_file
 
         try:

@@ -30,6 +30,7 @@ from ehss_rt.identify.fit import (
     vaf,
 )
 from ehss_rt.identify.schedule import check_schedule, format_plan, load_schedule
+from ehss_rt.plant.full import AMP_INPUT_LIMIT_V
 from ehss_rt.plant.params import PlantParams, load_params
 from ehss_rt.resources import config_path
 from ehss_rt.schema import ConfigError
@@ -57,11 +58,14 @@ def parse_bounds(items: Sequence[str]) -> dict[str, tuple[float, float]]:
         except ValueError:
             raise ConfigError(f"--bound {item!r}: expected NAME=LO:HI") from None
         name = name.strip()
-        floor = 0.0 if name in LINEAR_FIT else None  # 0 is a value these two may take
+        linear = name in LINEAR_FIT  # 0 is a value these may take
         if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi or (
-                lo < 0.0 if floor is not None else lo <= 0.0):
-            need = "0 <= LO < HI" if floor is not None else "0 < LO < HI"
+                lo < 0.0 if linear else lo <= 0.0):
+            need = "0 <= LO < HI" if linear else "0 < LO < HI"
             raise ConfigError(f"--bound {item!r}: the bound is empty (needs {need})")
+        if name == "u_db" and hi >= AMP_INPUT_LIMIT_V:
+            raise ConfigError(f"--bound {item!r}: a dead band is below the valve's "
+                              f"{AMP_INPUT_LIMIT_V:g} V input range")
         out[name] = (lo, hi)
     return out
 
@@ -152,6 +156,10 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         raise ConfigError("no test left to fit (all held out or refused)")
     progress(f"fitting {', '.join(spec.names)} to {sum(t.use == 'fit' for t in tests)} tests "
              f"({sum(t.n for t in tests if t.use == 'fit')} samples) ...")
+    if prior.f_c > 0.0:
+        progress(f"note: the prior's Coulomb friction f_c = {prior.f_c:g} N is simulated, but "
+                 "each test starts from rest with the forces balanced, which friction need not "
+                 "leave: read the fit as approximate")
     try:
         fr = fit(prior, tests, spec, progress)
     except ValueError as exc:
@@ -184,7 +192,11 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
     units = units_of(prior_text)
     out_path.write_text(plant_file_text(prior_text, Path(prior_path).name, fr,
                                         [t.source for t in tests], today()))
-    identified = load_params(str(out_path))  # the file as written loads as a plant
+    try:
+        identified = load_params(str(out_path))  # the file as written loads as a plant
+    except ValueError as exc:  # a --bound let the fit reach a value no plant may have
+        raise ConfigError(f"{out_path}: the fitted values make no valid plant: "
+                          f"{str(exc).splitlines()[0]}") from None
     params_out: dict[str, Any] = {}
     for name, value in identified.as_dict().items():
         fitted = name in fr.values

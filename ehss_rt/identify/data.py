@@ -103,21 +103,25 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
 def _io_timing(cols: dict[str, np.ndarray], k0: int, k1: int, dt: float,
                t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """When each sample was taken and when its command reached the valve, for a driver that
-    talks to the plant over a link: the loop woke ``wake_latency_us`` after its deadline (less
-    the periods it skipped), the position was sampled half-way through the read, and the
-    command arrived half-way through the write, after the read, control and safety. Returns
-    the sample times from the first one and each command's delay after its sample (within
-    0..0.9 of the time to the next sample)."""
+    talks to the plant over a link. The loop woke ``wake_latency_us`` after its deadline (less
+    the periods it skipped); the read ended ``read_us`` later, and the driver's
+    ``sample_age_us`` says how old the value was then (a polled request: half its round trip;
+    a streamed frame or a position read during the previous cycle's write, FC 23: older). No
+    age (0): half the read. The command arrived half-way through the write, after the read,
+    control and safety. Returns the sample times from the first one and each command's
+    arrival after its own sample (it may come after the next sample, FC 23)."""
     sl = slice(k0, k1)
     wake = np.clip(cols["wake_latency_us"][sl] * 1e-6, 0.0, None)
     wake = np.where(wake >= dt, np.mod(wake, dt), wake)  # woken late: on the grid it kept
-    read = cols["read_us"][sl] * 1e-6
-    sampled = t + wake + 0.5 * read
+    read = np.clip(cols["read_us"][sl] * 1e-6, 0.0, None)
+    age = cols["sample_age_us"][sl] * 1e-6
+    age = np.where(np.isfinite(age) & (age > 0.0), age, 0.5 * read)
+    read_end = t + wake + read
+    sampled = read_end - age
+    arrival = read_end + (cols["control_us"][sl] + cols["safety_us"][sl]
+                          + 0.5 * cols["write_us"][sl]) * 1e-6
     time_s = sampled - sampled[0]
-    delay = (0.5 * read + (cols["control_us"][sl] + cols["safety_us"][sl]
-                           + 0.5 * cols["write_us"][sl]) * 1e-6)
-    held = np.maximum(np.append(np.diff(time_s), dt), 0.0)  # an overrun may reorder them
-    return time_s, np.clip(delay, 0.0, 0.9 * held)
+    return time_s, np.clip(arrival - sampled, 0.0, None)
 
 
 def quantum_of(positions: np.ndarray) -> float:

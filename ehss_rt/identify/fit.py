@@ -65,7 +65,8 @@ NOT_FITTED = {
     "f_c": "Coulomb friction is simulated (plant file key f_c) but not identified: a load "
            "coming to rest with it holds, or slowly creeps off, a pressure imbalance up to f_c, "
            "and the fit starts each test from rest with the forces balanced; measure it (the "
-           "pressure difference that just moves the load, times the area) and set f_c",
+           "pressure difference that just moves the load, times the area), set f_c in the "
+           "prior, and read the fit of the others as approximate",
 }
 
 #: The RK4 step used by the fit's simulation: the plant's own default substep is 0.25 ms; at
@@ -100,16 +101,17 @@ class TestData:
     use: str = "fit"  # "fit" | "holdout"
     source: str = ""
     meta: dict[str, Any] = field(default_factory=dict)
-    # Sample times from the first one, where the loop skipped periods (a late wake-up on the
-    # rig): the valve held its command over the gap. None: every sample dt_s apart.
+    # Sample times from the first one: where the loop skipped periods (a late wake-up on the
+    # rig; the valve held its command over the gap), and through a link, when each sample
+    # was taken (data.py). None: every sample dt_s apart.
     time_s: np.ndarray | None = None
     # Per-sample weight of the residual: 0 for a sample the loop or the link marked doubtful
     # (an overrun, skipped periods, a stale repeat while the load moves). None: all 1.
     weight: np.ndarray | None = None
     # The command reaches the valve this long after the position was sampled (the I/O
-    # path: half the read, control, safety, half the write), below one period: one figure,
-    # or one per sample. 0 for the in-process plant, which applies each command from the
-    # sample on.
+    # path: the sample's age, control, safety, half the write): one figure, or one per
+    # sample; it may exceed the time to the next sample. 0 for the in-process plant, which
+    # applies each command from the sample on.
     delay_s: float | np.ndarray = 0.0
 
     @property
@@ -119,12 +121,6 @@ class TestData:
     @property
     def t_s(self) -> np.ndarray:
         return self.time_s if self.time_s is not None else np.arange(self.n) * self.dt_s
-
-    def steps_s(self) -> list[float]:
-        """From each sample to the next."""
-        if self.time_s is None:
-            return [self.dt_s] * self.n
-        return np.append(np.diff(self.time_s), self.dt_s).tolist()
 
     def delays_s(self) -> list[float]:
         """From each sample to the moment its command reached the valve."""
@@ -154,16 +150,23 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
                       i_fs_a=params.i_fs, tau_s=params.tau)
     out = [0.0] * test.n
     step = plant.step
-    u_prev = 0.0  # the load was at rest at 0 V
-    for k, (u, h, d) in enumerate(zip(test.u_v.tolist(), test.steps_s(), test.delays_s(),
-                                      strict=True)):
+    samples = test.t_s.tolist()
+    arrivals = [ts + d for ts, d in zip(samples, test.delays_s(), strict=True)]
+    u_list = test.u_v.tolist()
+    n = test.n
+    u_now = 0.0  # the load was at rest at 0 V
+    t = samples[0]
+    j = 0  # the next command to reach the valve
+    for k in range(n):
+        ts = samples[k]
+        while j < n and arrivals[j] <= ts:  # commands that arrived before this sample
+            step(u_now, arrivals[j] - t)
+            t = max(t, arrivals[j])
+            u_now = u_list[j]
+            j += 1
+        step(u_now, ts - t)
+        t = max(t, ts)
         out[k] = plant.position_m
-        if 0.0 < d < h:
-            step(u_prev, d)  # the previous command until this one arrives
-            step(u, h - d)
-        else:
-            step(u, h)
-        u_prev = u
     return np.asarray(out)
 
 

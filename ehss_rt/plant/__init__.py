@@ -95,6 +95,9 @@ def resolve_plant_config(
                          f"got {merged['pressure_dynamics']!r}")
     params = load_params(str(merged["parameters"]), base_dir)
     params = override_params(params, merged["params"] or {})
+    if merged["model"] == "interval" and (params.f_c or params.u_db):
+        raise ValueError("[plant] f_c and u_db (Coulomb friction, valve dead band) are not in "
+                         "the interval model (Eq. 23): use model = 'full'")
     merged["a"] = _coefficient_overrides(merged["a"] or {})
     if merged["i_fs_a"] is None:
         merged["i_fs_a"] = params.i_fs

@@ -240,14 +240,15 @@ class FullPlant:
          inv_ml, kamp, inv_tau, _, _, beta2, fcm, udb) = self._c  # fmt: skip
         signed = self._signed
         i, xs, vs, p1, p2, xl, vl = state
-        if udb:
-            u = dead_band(u, udb)
         rl = r2 - r1 * xs  # Eq. 2
         if self._amp:
             if u > AMP_INPUT_LIMIT_V:
                 u = AMP_INPUT_LIMIT_V
             elif u < -AMP_INPUT_LIMIT_V:
                 u = -AMP_INPUT_LIMIT_V
+        if udb:  # in the valve, after the amplifier's input range
+            u = dead_band(u, udb)
+        if self._amp:
             di = (kamp * u - i) * inv_tau
         else:
             di = rl * inv_n2 * (u - i * r - i * r1n2 / (rl * rl) * vs)  # Eq. 8
@@ -280,13 +281,16 @@ class FullPlant:
         sqrt = math.sqrt
         amp = self._amp
         signed = self._signed
-        u = dead_band(valve_volts, udb) if udb else valve_volts
+        u = valve_volts
         vc = COULOMB_V_MPS
         if amp:
             if u > AMP_INPUT_LIMIT_V:
                 u = AMP_INPUT_LIMIT_V
             elif u < -AMP_INPUT_LIMIT_V:
                 u = -AMP_INPUT_LIMIT_V
+        if udb:  # in the valve, after the amplifier's input range
+            u = dead_band(u, udb)
+        if amp:
             iref = kamp * u
         else:
             iref = 0.0

@@ -93,8 +93,9 @@ def _validate(p: PlantParams, source: str) -> None:
     for name in _POSITIVE:
         if not getattr(p, name) > 0.0:
             raise ValueError(f"{source}: parameter '{name}' must be > 0, got {getattr(p, name)}")
-    if not (0.0 <= p.f_c < math.inf):
-        raise ValueError(f"{source}: parameter 'f_c' must be >= 0, got {p.f_c}")
+    if not 0.0 <= p.f_c < p.p_s * p.A_a:  # beyond the cylinder's force nothing could move
+        raise ValueError(f"{source}: parameter 'f_c' must lie in [0, p_s*A_a = "
+                         f"{p.p_s * p.A_a:.4g} N), got {p.f_c}")
     if not 0.0 <= p.u_db < 10.0:
         raise ValueError(f"{source}: parameter 'u_db' must lie in [0, 10) V, got {p.u_db}")
     if p.rod >= p.bore:

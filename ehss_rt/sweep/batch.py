@@ -134,7 +134,7 @@ class _Rk4Batch:
         h = dt_s / nsub
         hh = 0.5 * h
         h6 = h / 6.0
-        iref = self.c[self.KAMP] * np.clip(self._input(u), -10.0, 10.0)  # the amplifier's range
+        iref = self.c[self.KAMP] * self._input(np.clip(u, -10.0, 10.0))  # the amplifier's range
         x = self.x
         k1, k2, k3, k4 = self.k
         y = self.stage

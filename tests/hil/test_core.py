@@ -44,5 +44,5 @@ def test_a_command_acts_from_its_arrival() -> None:
         after = (time.monotonic_ns() - start_ns) * 1e-9
         t_cmd, v_cmd, _ = plant.commands_received[-1]
         assert v_cmd == volts
-        assert before <= t_cmd - plant_t0 <= after
+        assert before - 1e-6 <= t_cmd - plant_t0 <= after + 1e-6  # a sum of steps: rounding
         time.sleep(0.01)

@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from identify_helpers import run_cli
 
@@ -50,7 +51,7 @@ def test_bad_schedules_are_refused(tmp_path: Path, text: str, words: str) -> Non
 
 
 @pytest.mark.parametrize("bound", ["beta=2e7:1e7", "beta=1e7:1e7", "beta=-1:5", "beta=x",
-                                   "beta=0:1e7", "u_db=-0.1:1"])
+                                   "beta=0:1e7", "u_db=-0.1:1", "u_db=0:12"])
 def test_empty_or_bad_bound_is_refused(tmp_path: Path, bound: str) -> None:
     fit = ["--fit", "beta,omega,b_l,i_fs,tau,u_db"]
     _refused(run_cli("identify", "--dry-run", *fit, "--bound", bound, cwd=tmp_path), "--bound")
@@ -151,3 +152,36 @@ def test_paper_preset_reports_section_3_figures(tmp_path: Path) -> None:
     assert 0.0 < m["excitation_delay_s"] < m["time_constant_s"] < 1.0
     assert all(r["stopped_by_rule"] for r in out["runs"])  # both cut before the soft limits
     assert all(math.isfinite(f["nrmse"]) for f in out["fit"].values())
+
+
+def _timing_columns(n: int, **given: list[float]) -> dict[str, np.ndarray]:
+    cols = {name: np.zeros(n) for name in ("wake_latency_us", "read_us", "sample_age_us",
+                                           "control_us", "safety_us", "write_us")}
+    cols.update({name: np.asarray(v, dtype=float) for name, v in given.items()})
+    return cols
+
+
+def test_sample_and_command_times_come_from_the_recorded_io() -> None:
+    """Written out from the loop's order (wake, read, control, safety, write) at 200 Hz: a
+    polled read's sample is its age before the read's end, a value read during the previous
+    cycle's write (FC 23) is older than a period, no age means half the read, and a wake-up
+    later than a period keeps only what is past the grid it rejoined."""
+    from ehss_rt.identify.data import _io_timing
+
+    dt = 0.005
+    t = np.array([0.0, 0.005, 0.010, 0.020])  # one period skipped before the last sample
+    cols = _timing_columns(4, wake_latency_us=[10.0, 20.0, 30.0, 5040.0],
+                           read_us=[400.0, 500.0, 600.0, 400.0],
+                           sample_age_us=[200.0, 6000.0, 0.0, 100.0],
+                           control_us=[10.0] * 4, safety_us=[5.0] * 4,
+                           write_us=[300.0] * 4)
+    time_s, delay_s = _io_timing(cols, 0, 4, dt, t)
+    sampled = [0.0 + 10e-6 + 400e-6 - 200e-6,        # polled: age before the read's end
+               0.005 + 20e-6 + 500e-6 - 6000e-6,     # FC 23: the previous cycle's reading
+               0.010 + 30e-6 + 300e-6,               # no age: half the read
+               0.020 + 40e-6 + 400e-6 - 100e-6]      # woke 5.04 ms late: 40 us past its grid
+    arrival = [0.0 + 10e-6 + 400e-6 + 165e-6, 0.005 + 20e-6 + 500e-6 + 165e-6,
+               0.010 + 30e-6 + 600e-6 + 165e-6, 0.020 + 40e-6 + 400e-6 + 165e-6]
+    assert time_s == pytest.approx(np.array(sampled) - sampled[0], abs=1e-12)
+    assert delay_s == pytest.approx(np.array(arrival) - np.array(sampled), abs=1e-12)
+    assert delay_s[1] > dt  # the FC 23 command reaches the valve after the next sample

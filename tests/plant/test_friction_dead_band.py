@@ -43,19 +43,37 @@ def test_coulomb_friction_costs_the_force_f_c_while_moving() -> None:
     assert v_fric == pytest.approx(v_visc, rel=2e-3)
 
 
-def test_a_stiff_friction_shortens_the_substep_and_stays_stable() -> None:
+def test_a_stiff_friction_shortens_the_substep_and_stays_accurate() -> None:
     """(The inline RK4 against derivatives() with f_c and u_db: tests/plant/test_plant_forms.py.)
-    2 kN of friction smoothed over 5 mm/s is a mode at 40 000 1/s, beyond RK4 at 0.25 ms."""
-    # a stiff friction at the default 1 kHz step: the substep shrinks, the load stays bounded
-    stiff = FullPlant(replace(P, f_c=2000.0), initial_position_m=0.15)
-    for k in range(2000):
-        stiff.step(5.0 if k < 500 else 0.0, 1e-3)
-        assert abs(stiff.velocity_mps) < 1.0
+    2 kN of friction smoothed over 5 mm/s is a mode at 4 000 1/s, beyond what RK4 at the
+    default 0.25 ms resolves: the plant's own 1 kHz stepping must still follow an implicit
+    (Radau) solution of the same right-hand side to well under a sensor step."""
+    from scipy.integrate import solve_ivp
+
+    params = replace(P, f_c=2000.0)
+    plant = FullPlant(params, initial_position_m=0.15)
+    y = plant.state()
+    for u, n in ((5.0, 300), (0.0, 700)):
+        sol = solve_ivp(lambda _t, s, u=u: plant.derivatives(tuple(s), u), (0.0, n * 1e-3), y,
+                        method="Radau", rtol=1e-10, atol=1e-12)
+        y = tuple(sol.y[:, -1])
+        for _ in range(n):
+            plant.step(u, 1e-3)
+        assert plant.position_m == pytest.approx(y[5], abs=1e-6)
+        assert plant.velocity_mps == pytest.approx(y[6], abs=1e-5)
+    assert plant.position_m > 0.151  # it moved against the friction
+
+
+def test_the_interval_model_refuses_them() -> None:
+    from ehss_rt.plant import make_plant
+
+    with pytest.raises(ValueError, match="interval model"):
+        make_plant({"model": "interval", "params": {"u_db": 0.2}})
 
 
 def test_the_keys_are_optional_and_checked() -> None:
     values = {k: v for k, v in P.as_dict().items() if k not in ("f_c", "u_db")}
     assert params_from_mapping(values).f_c == 0.0
-    for bad in ({"f_c": -1.0}, {"u_db": 10.0}, {"u_db": -0.1}):
+    for bad in ({"f_c": -1.0}, {"f_c": P.p_s * P.A_a}, {"u_db": 10.0}, {"u_db": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             params_from_mapping({**values, **bad})

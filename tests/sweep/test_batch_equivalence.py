@@ -95,7 +95,8 @@ def test_batch_matches_scalar_with_friction_and_dead_band() -> None:
     both sides of the twin; one point without them shares the batch (its substep then is the
     stiffest point's)."""
     points = _points("full", "sta_do", 3, seed=7)
-    for p, f_c, u_db in zip(points, (150.0, 60.0, 0.0), (0.3, 0.0, 0.0), strict=True):
+    # 900 N is stiff enough at rest to shorten the plant's substep (tests/plant)
+    for p, f_c, u_db in zip(points, (900.0, 60.0, 0.0), (0.3, 0.0, 0.0), strict=True):
         p["plant.params.f_c"] = f_c
         p["plant.params.u_db"] = u_db
     cfgs = [point_config(BASE, p) for p in points]
