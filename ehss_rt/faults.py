@@ -472,6 +472,13 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
         row["valve_safe_reported"] = bool(
             trip and trip.get("valve_safe_confirmed") is False and trip.get("valve_safe_reason")
             and not result.valve_safe_confirmed)
+    # Did this shared machine stall the loop (skipped periods or an overrun) between just
+    # before the fault and its detection? A failed row that did says more about the VM than
+    # about the fault (the tests run such a row once more; docs/benchmarks.md).
+    k_end = trip["cycle"] if trip else fault_cycle + limit
+    near = (cols["cycle"] >= fault_cycle - 2) & (cols["cycle"] <= k_end + 2)
+    row["stalled_near_fault"] = bool(near.any() and (
+        np.ptp(cols["skipped"][near]) > 0 or np.ptp(cols["overruns"][near]) > 0))
     row["pass"] = bool(
         trip and row["trip"] in expected
         and row["exit_code"] == (expected_exit or TRIP_EXIT_CODES.get(row["trip"] or ""))

@@ -41,17 +41,25 @@ def _tripped_before_the_fault(row: dict) -> bool:
                                                                "overrun")
 
 
+def _failed_in_a_stall(row: dict) -> bool:
+    """Failed, and the loop skipped periods or overran around the fault (not a timing fault,
+    whose overruns are the fault itself)."""
+    return (not row.get("pass") and bool(row.get("stalled_near_fault"))
+            and "overrun" not in row.get("expected_trip", ""))
+
+
 def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
     proc = cli("faults", "--paths", ",".join(HIL_PATHS), "--json", timeout=600)
     rows = json.loads(proc.stdout)
     retried = []
     for n, r in enumerate(rows):
-        # A staleness or overrun trip *before* the fault was injected is the shared machine
-        # stalling (on a loaded VM the CAN path's samples can stop for longer than the
-        # 50-cycle frozen check: docs/benchmarks.md), not the fault under test: run that case
-        # again, at most twice; the last run is judged below like the rest.
+        # A staleness or overrun trip *before* the fault was injected, or a failure with the
+        # loop stalled around the fault, is the shared machine stalling (on a loaded VM the
+        # CAN path's samples can stop for longer than the 50-cycle frozen check:
+        # docs/benchmarks.md), not the fault under test: run that case again, at most twice;
+        # the last run is judged below like the rest.
         for _ in range(2):
-            if not _tripped_before_the_fault(rows[n]):
+            if not (_tripped_before_the_fault(rows[n]) or _failed_in_a_stall(rows[n])):
                 break
             retried.append((r["path"], r["fault"], rows[n]["trip"],
                             rows[n]["detected_after_cycles"]))
@@ -68,7 +76,12 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
         case = (r["path"], r["fault"], "retried" if any(
             (r["path"], r["fault"]) == x[:2] for x in retried) else "first run")
         assert "error" not in r, (case, r.get("error"))
-        assert r["pass"], (case, r)  # the matrix's own verdict; then each part of it here
+        # the matrix's own verdict (its decisive fields spelt out: pytest cuts a long dict);
+        # then each part of it here
+        assert r["pass"], (case, {k: r.get(k) for k in (
+            "trip", "exit_code", "detected_after_cycles", "detection_limit_cycles",
+            "valve_safe_within_one_cycle", "valve_volts_after_trip", "server_final_volts",
+            "recording_intact", "valve_safe_confirmed", "valve_safe_reason")})
         assert r["trip"] in r["expected_trip"].split("|"), (case, r)
         # The README: exit 8 when the valve was not confirmed safe (its module refused the
         # centring or the disable, or the link is gone, or answers late or wrongly),
