@@ -99,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
     idn.add_argument("--prior", metavar="FILE",
                      help="parameter file to start from (default: the config's plant.parameters)")
     idn.add_argument("--fit", metavar="NAMES", help="comma-separated parameters to fit "
-                     "(default: beta,omega,b_l,i_fs,tau; add u_db for the valve's dead band)")
+                     "(default: beta,omega,b_l,i_fs,tau; add u_db, f_c for the valve's dead "
+                     "band and Coulomb friction)")
     idn.add_argument("--bound", action="append", default=[], metavar="NAME=LO:HI",
                      help="search box of a fitted parameter, plant units (repeatable)")
     idn.add_argument("--holdout", metavar="NAMES",

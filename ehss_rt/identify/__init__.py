@@ -22,7 +22,6 @@ from ehss_rt.identify.data import load_test
 from ehss_rt.identify.fit import (
     DEFAULT_FIT,
     LINEAR_FIT,
-    NOT_FITTED,
     FitSpec,
     fit,
     nrmse,
@@ -83,9 +82,7 @@ def _fit_spec(prior: PlantParams, names: Sequence[str] | None,
             raise ConfigError(f"--bound {n}: not a fitted parameter (--fit {','.join(chosen)})")
     if len(set(chosen)) != len(chosen):
         raise ConfigError("--fit: a parameter is named twice")
-    for n in chosen:
-        if n in NOT_FITTED:
-            raise ConfigError(f"--fit {n}: {NOT_FITTED[n]}")
+
     return FitSpec(names=chosen, bounds=dict(bounds), front_end=front_end)
 
 
@@ -156,10 +153,6 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         raise ConfigError("no test left to fit (all held out or refused)")
     progress(f"fitting {', '.join(spec.names)} to {sum(t.use == 'fit' for t in tests)} tests "
              f"({sum(t.n for t in tests if t.use == 'fit')} samples) ...")
-    if prior.f_c > 0.0:
-        progress(f"note: the prior's Coulomb friction f_c = {prior.f_c:g} N is simulated, but "
-                 "each test starts from rest with the forces balanced, which friction need not "
-                 "leave: read the fit as approximate")
     try:
         fr = fit(prior, tests, spec, progress)
     except ValueError as exc:
@@ -168,10 +161,12 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
     # Each fitted test with its own fitted pressure level; a held-out one with their mean.
     used = [t for t in tests if t.use == "fit"]
     p2_of = {id(t): p for t, p in zip(used, fr.p2_fractions, strict=True)}
+    # a held-out test's imbalance is not fitted: the creep its rest shows carries it
+    f0_of = {id(t): f for t, f in zip(used, fr.imbalances_n, strict=True)}
     p2_mean = float(np.mean(fr.p2_fractions)) if fr.p2_fractions else 0.5
     sims, per_test = [], {}
     for t in tests:
-        s = simulate(fr.params, t, p2_of.get(id(t), p2_mean), front_end)
+        s = simulate(fr.params, t, p2_of.get(id(t), p2_mean), front_end, f0_of.get(id(t)))
         sims.append(s)
         per_test[t.name] = {"nrmse": nrmse(t, s), "vaf_pct": vaf(t, s), "used": t.use,
                             "samples": t.n, "recording": t.source,

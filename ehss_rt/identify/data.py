@@ -92,12 +92,14 @@ def load_test(path: str | Path, use: str | None = None) -> TestData:
     xr = cols["position_m"][tail]
     x0 = float(np.mean(xr))
     quantum = quantum_of(cols["position_m"][live])
-    resid = xr - np.polyval(np.polyfit(np.arange(len(xr)), xr, 1), np.arange(len(xr)))
+    trend = np.polyfit(tail - k0, xr, 1)  # position against samples before the excitation
+    resid = xr - np.polyval(trend, tail - k0)
     noise = max(float(np.std(resid)), quantum / math.sqrt(12.0), NOISE_FLOOR_M)
     return TestData(name=str(info.get("name", path.stem)), dt_s=dt,
                     u_v=cols["u_applied_v"][k0:k1].copy(), position_m=x, x0_m=x0,
                     noise_m=noise, use=use or str(info.get("use", "fit")), source=str(path),
-                    meta=dict(info), time_s=time_s, weight=weight, delay_s=delay)
+                    meta=dict(info), time_s=time_s, weight=weight, delay_s=delay,
+                    x0_trend_m=float(np.polyval(trend, 0.0)), v0_trend_mps=float(trend[0]) / dt)
 
 
 def _io_timing(cols: dict[str, np.ndarray], k0: int, k1: int, dt: float,

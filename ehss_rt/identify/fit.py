@@ -21,7 +21,10 @@ near the prior's: the report flags it as not identifiable.
 
 Nuisance per test: the chamber pressure level at rest. With the spool centred both chambers
 are shut; the force balance A_a p1 = A_b p2 fixes their ratio, not their level, which the
-previous motion left behind. Each test fits its own p2 fraction of p_s.
+previous motion left behind. Each test fits its own p2 fraction of p_s. With Coulomb
+friction (fitted, or in the prior) a second one: the force imbalance friction left the load
+holding, which it creeps off (see creeping_start); a held-out test takes the one its rest's
+creep shows.
 """
 
 from __future__ import annotations
@@ -58,16 +61,14 @@ PRIOR_SIGMA_LOG = 1.0
 #: spool a few per cent of its 10 V range.
 LINEAR_FIT: dict[str, tuple[float, tuple[float, float]]] = {
     "u_db": (0.5, (0.0, 2.0)),
+    "f_c": (200.0, (0.0, 1000.0)),
 }
 
-#: Plant parameters the fit refuses, with why (one line each).
-NOT_FITTED = {
-    "f_c": "Coulomb friction is simulated (plant file key f_c) but not identified: a load "
-           "coming to rest with it holds, or slowly creeps off, a pressure imbalance up to f_c, "
-           "and the fit starts each test from rest with the forces balanced; measure it (the "
-           "pressure difference that just moves the load, times the area), set f_c in the "
-           "prior, and read the fit of the others as approximate",
-}
+#: With Coulomb friction each fitted test's starting force imbalance is a nuisance of its
+#: own (see creeping_start), in units of F0_SCALE_N, within +-F0_MAX_N.
+F0_SCALE_N = 100.0
+F0_MAX_N = 1000.0
+
 
 #: The RK4 step used by the fit's simulation: the plant's own default substep is 0.25 ms; at
 #: 1 ms the load position differs by ~1e-10 m over a 20 s pulse (see plant/full.py), far
@@ -113,6 +114,10 @@ class TestData:
     # sample; it may exceed the time to the next sample. 0 for the in-process plant, which
     # applies each command from the sample on.
     delay_s: float | np.ndarray = 0.0
+    # The rest's trend at the first excitation sample: where a load that still creeps
+    # (Coulomb friction holds it back, slowly) starts, and how fast. None: x0_m, at rest.
+    x0_trend_m: float | None = None
+    v0_trend_mps: float = 0.0
 
     @property
     def n(self) -> int:
@@ -139,8 +144,10 @@ class FitSpec:
 
 
 def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
-             front_end: str = "amplifier") -> np.ndarray:
-    """The model's load position at every sample of ``test``, from rest at its start."""
+             front_end: str = "amplifier", imbalance_n: float | None = None) -> np.ndarray:
+    """The model's load position at every sample of ``test``, from rest at its start; with
+    Coulomb friction, creeping as the rest's trend shows, off a force imbalance: the one
+    given (fitted), or the one that carries the trend's speed."""
     dt = test.dt_s
     # FullPlant shortens this where Coulomb friction is stiff (COULOMB_H_LAMBDA)
     substeps = max(1, math.ceil(dt / FIT_STEP_S - 1e-9))
@@ -148,6 +155,9 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
     plant = FullPlant(params, front_end=front_end, substeps=substeps, nominal_dt_s=dt,
                       initial_position_m=x0, initial_p2_fraction=p2_fraction,
                       i_fs_a=params.i_fs, tau_s=params.tau)
+    if params.f_c > 0.0 and test.x0_trend_m is not None:
+        plant.set_state(creeping_start(params, test.x0_trend_m, test.v0_trend_mps,
+                                       p2_fraction, imbalance_n))
     out = [0.0] * test.n
     step = plant.step
     samples = test.t_s.tolist()
@@ -168,6 +178,30 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
         t = max(t, ts)
         out[k] = plant.position_m
     return np.asarray(out)
+
+
+def creeping_start(params: PlantParams, x0_m: float, v0_mps: float, p2_fraction: float,
+                   imbalance_n: float | None = None) -> tuple[float, ...]:
+    """The state of a load creeping with the valve centred: with Coulomb friction a load comes
+    to rest holding a pressure imbalance and creeps off it slowly (the chambers are shut; the
+    imbalance goes as the oil is compressed). The force balance carries the friction at the
+    creep speed, A_a p1 - A_b p2 = b_l v + f_c v / (|v| + v_c) (the load's own mode,
+    m_l v_c / f_c, is under a millisecond: it is there at once). Given the imbalance, the
+    speed follows (a quadratic in v); else the force follows from v0_mps."""
+    from ehss_rt.plant.full import COULOMB_V_MPS
+
+    vc = COULOMB_V_MPS
+    if imbalance_n is None:
+        force = params.b_l * v0_mps + params.f_c * v0_mps / (abs(v0_mps) + vc)
+    else:
+        force = imbalance_n
+        f = abs(force)
+        b = params.b_l * vc + params.f_c - f
+        v = (-b + math.sqrt(b * b + 4.0 * params.b_l * f * vc)) / (2.0 * params.b_l)
+        v0_mps = math.copysign(v, force)
+    p2 = p2_fraction * params.p_s
+    p1 = min(max((params.A_b * p2 + force) / params.A_a, 0.0), params.p_s)
+    return (0.0, 0.0, 0.0, p1, p2, min(max(x0_m, 0.0), params.stroke), v0_mps)
 
 
 class Problem:
@@ -203,6 +237,9 @@ class Problem:
             lo.append(math.log(b_lo / p))
             hi.append(math.log(b_hi / p))
         n_p2 = len(self.tests) if spec.fit_p2 else 0
+        self.n_p2 = n_p2
+        self.friction = "f_c" in self.names or prior.f_c > 0.0
+        n_f0 = len(self.tests) if self.friction else 0
         self.n_global = g = len(self.names)
         self.orig_lower, self.orig_upper = np.array(lo), np.array(hi)
         self.A = np.eye(g)
@@ -210,8 +247,9 @@ class Problem:
             i, w = self.names.index("i_fs"), self.names.index("omega")
             self.A[w, i] = -2.0  # log omega = log(i_fs^2 omega) - 2 log i_fs
             lo[w], hi[w] = lo[w] + 2.0 * lo[i], hi[w] + 2.0 * hi[i]
-        self.lower = np.array(lo + [P2_BOUNDS[0]] * n_p2)
-        self.upper = np.array(hi + [P2_BOUNDS[1]] * n_p2)
+        f0_box = F0_MAX_N / F0_SCALE_N
+        self.lower = np.array(lo + [P2_BOUNDS[0]] * n_p2 + [-f0_box] * n_f0)
+        self.upper = np.array(hi + [P2_BOUNDS[1]] * n_p2 + [f0_box] * n_f0)
         self.sizes = [t.n for t in self.tests]
         self.offsets = np.concatenate([[0], np.cumsum(self.sizes)])
         self.evaluations = 0
@@ -220,6 +258,8 @@ class Problem:
         theta = np.zeros(self.n_global)
         if self.spec.fit_p2:
             theta = np.concatenate([theta, [0.5] * len(self.tests)])
+        if self.friction:
+            theta = np.concatenate([theta, [0.0] * len(self.tests)])
         return np.clip(theta, self.lower, self.upper)
 
     def log_params(self, theta: np.ndarray) -> np.ndarray:
@@ -239,16 +279,23 @@ class Problem:
     def p2_at(self, theta: np.ndarray, j: int) -> float:
         return float(theta[self.n_global + j]) if self.spec.fit_p2 else 0.5
 
-    def test_residual(self, params: PlantParams, j: int, p2: float) -> np.ndarray:
+    def f0_at(self, theta: np.ndarray, j: int) -> float | None:
+        """Test j's starting force imbalance, N (with friction; else None)."""
+        if not self.friction:
+            return None
+        return float(theta[self.n_global + self.n_p2 + j]) * F0_SCALE_N
+
+    def test_residual(self, params: PlantParams, j: int, p2: float,
+                      f0: float | None = None) -> np.ndarray:
         t = self.tests[j]
-        sim = simulate(params, t, p2, self.spec.front_end)
+        sim = simulate(params, t, p2, self.spec.front_end, f0)
         r = (sim - t.position_m) / t.noise_m
         return r if t.weight is None else r * t.weight
 
     def residuals(self, theta: np.ndarray) -> np.ndarray:
         self.evaluations += 1
         params = self.params_at(theta)
-        data = [self.test_residual(params, j, self.p2_at(theta, j))
+        data = [self.test_residual(params, j, self.p2_at(theta, j), self.f0_at(theta, j))
                 for j in range(len(self.tests))]
         prior_rows = (self.A @ theta[: self.n_global]) / PRIOR_SIGMA_LOG
         return np.concatenate(data + [prior_rows])
@@ -266,14 +313,21 @@ class Problem:
             th = theta.copy()
             th[i] += step
             jac[:, i] = (self.residuals(th) - base) / step
-        if self.spec.fit_p2:
-            params = self.params_at(theta)
-            for j in range(n_tests):
-                i = self.n_global + j
-                step = 1e-4 if theta[i] + 1e-4 <= self.upper[i] else -1e-4
-                rows = slice(self.offsets[j], self.offsets[j + 1])
-                jac[rows, i] = (self.test_residual(params, j, self.p2_at(theta, j) + step)
-                                - base[rows]) / step
+        params = self.params_at(theta)
+        for j in range(n_tests if self.spec.fit_p2 else 0):
+            i = self.n_global + j
+            step = 1e-4 if theta[i] + 1e-4 <= self.upper[i] else -1e-4
+            rows = slice(self.offsets[j], self.offsets[j + 1])
+            jac[rows, i] = (self.test_residual(params, j, self.p2_at(theta, j) + step,
+                                               self.f0_at(theta, j)) - base[rows]) / step
+        for j in range(n_tests if self.friction else 0):  # a test's own imbalance, likewise
+            i = self.n_global + self.n_p2 + j
+            step = 1e-3 if theta[i] + 1e-3 <= self.upper[i] else -1e-3
+            rows = slice(self.offsets[j], self.offsets[j + 1])
+            f0 = self.f0_at(theta, j)
+            assert f0 is not None
+            jac[rows, i] = (self.test_residual(params, j, self.p2_at(theta, j),
+                                               f0 + step * F0_SCALE_N) - base[rows]) / step
         if self.progress is not None:
             self.progress(f"fit: {self.evaluations} model evaluations, cost "
                           f"{0.5 * float(base @ base):.4g}")
@@ -290,6 +344,7 @@ class FitResult:
     correlation: np.ndarray
     worst_pair: tuple[str, str, float] | None
     p2_fractions: list[float]
+    imbalances_n: list[float | None]  # each fitted test's starting force imbalance (friction)
     cost: float
     reduced_chi2: float
     nfev: int
@@ -395,6 +450,7 @@ def fit(prior: PlantParams, tests: Sequence[TestData], spec: FitSpec,
         params=params, names=prob.names, values=values, stderr=stderr, identifiable=ident,
         correlation=corr_g, worst_pair=worst,
         p2_fractions=[prob.p2_at(theta, j) for j in range(len(used))],
+        imbalances_n=[prob.f0_at(theta, j) for j in range(len(used))],
         cost=float(res.cost), reduced_chi2=chi2, nfev=prob.evaluations, status=int(res.status),
         message=str(res.message), wall_s=wall, combinations=combos, kept=kept)
 

@@ -51,17 +51,15 @@ def test_bad_schedules_are_refused(tmp_path: Path, text: str, words: str) -> Non
 
 
 @pytest.mark.parametrize("bound", ["beta=2e7:1e7", "beta=1e7:1e7", "beta=-1:5", "beta=x",
-                                   "beta=0:1e7", "u_db=-0.1:1", "u_db=0:12"])
+                                   "beta=0:1e7", "u_db=-0.1:1", "u_db=0:12", "f_c=-5:100"])
 def test_empty_or_bad_bound_is_refused(tmp_path: Path, bound: str) -> None:
-    fit = ["--fit", "beta,omega,b_l,i_fs,tau,u_db"]
+    fit = ["--fit", "beta,omega,b_l,i_fs,tau,u_db,f_c"]
     _refused(run_cli("identify", "--dry-run", *fit, "--bound", bound, cwd=tmp_path), "--bound")
 
 
-def test_a_dead_band_may_start_at_zero_and_friction_is_not_fitted(tmp_path: Path) -> None:
-    run_cli("identify", "--dry-run", "--fit", "beta,u_db", "--bound", "u_db=0:1", cwd=tmp_path,
-            check=True)
-    _refused(run_cli("identify", "--dry-run", "--fit", "beta,f_c", cwd=tmp_path),
-             "not identified")
+def test_a_dead_band_and_friction_may_start_at_zero(tmp_path: Path) -> None:
+    run_cli("identify", "--dry-run", "--fit", "beta,u_db,f_c", "--bound", "u_db=0:1",
+            "--bound", "f_c=0:500", cwd=tmp_path, check=True)
 
 
 def test_dry_run_shows_the_plan_and_moves_nothing(tmp_path: Path) -> None:

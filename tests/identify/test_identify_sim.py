@@ -162,29 +162,36 @@ def test_b0_from_the_identified_plant_file(corner) -> None:
         assert "not written by `ehss-rt identify`" in line
 
 
-def test_a_valve_dead_band_is_identified(tmp_path: Path) -> None:
-    """The optional dead band (not in the paper's model) fitted beside the rest, from a prior
-    file that predates the key (it is appended to the plant file, fitted)."""
+def test_a_valve_dead_band_and_coulomb_friction_are_identified(tmp_path: Path) -> None:
+    """The optional dead band and Coulomb friction (not in the paper's model) fitted beside the
+    rest, from a prior file that predates the keys (they are appended to the plant file,
+    fitted). With friction each test starts creeping off a force imbalance of its own."""
     truth = write_perturbed(tmp_path / "truth.toml", INSIDE)
     text = (tmp_path / "truth.toml").read_text()
-    (tmp_path / "truth.toml").write_text(text.replace("\nu_db = 0.0 ", "\nu_db = 0.25 "))
-    truth["u_db"] = 0.25
+    text = text.replace("\nu_db = 0.0 ", "\nu_db = 0.25 ").replace("\nf_c = 0.0 ", "\nf_c = 120.0 ")
+    (tmp_path / "truth.toml").write_text(text)
+    truth.update(u_db=0.25, f_c=120.0)
     old = "\n".join(ln for ln in load_text_of_shipped().splitlines()
                     if not ln.startswith(("f_c =", "u_db =")))
     (tmp_path / "old.toml").write_text(old + "\n")
     sched = Path(__file__).with_name("hil-short.toml")
     proc = run_cli("identify", "--clock", "virtual", "--schedule", str(sched), "--json",
                    "--out", "id.toml", "--no-plot", "--set", "plant.parameters=truth.toml",
-                   "--prior", "old.toml", "--fit", "beta,omega,b_l,i_fs,tau,u_db",
+                   "--prior", "old.toml", "--fit", "beta,omega,b_l,i_fs,tau,u_db,f_c",
                    *TRANSMITTER, cwd=tmp_path, check=True)
     out = json.loads(proc.stdout)
-    check_recovered(out, truth)
-    db = out["parameters"]["u_db"]
-    assert db["identifiable"] and abs(db["value"] / 0.25 - 1.0) < 0.05, db
-    line = next(ln for ln in (tmp_path / "id.toml").read_text().splitlines()
-                if ln.startswith("u_db ="))
-    assert "fitted" in line
-    assert load_params(str(tmp_path / "id.toml")).u_db == pytest.approx(db["value"])
+    params = out["parameters"]
+    for name in ("beta", "b_l", "tau", "u_db", "f_c"):
+        assert abs(params[name]["value"] / truth[name] - 1.0) < 0.05, (name, params[name])
+    flow = out["combinations"]["i_fs^2*omega"]["value"]
+    assert abs(flow / (truth["i_fs"] ** 2 * truth["omega"]) - 1.0) < 0.05
+    assert out["fit"]["step+2"]["used"] == "holdout" and out["fit"]["step+2"]["nrmse"] < 0.05
+    written = (tmp_path / "id.toml").read_text().splitlines()
+    for name in ("u_db", "f_c"):
+        line = next(ln for ln in written if ln.startswith(f"{name} ="))
+        assert "fitted" in line
+        assert getattr(load_params(str(tmp_path / "id.toml")), name) == pytest.approx(
+            params[name]["value"])
 
 
 def load_text_of_shipped() -> str:
