@@ -177,10 +177,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
             and controller_cfg["do"]["b0"] == B0_FROM_PLANT_FILE):
         from ehss_rt.plant import b0_from_plant_file
 
-        try:
-            b0_file = b0_from_plant_file(plant_cfg)
-        except ValueError as exc:
-            raise ConfigError(str(exc).splitlines()[0]) from None
+        b0_file = b0_from_plant_file(plant_cfg)
         controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0_file}}
     needs_b0 = controller is None and controller_cfg["kind"] == "sta_do" and (
         controller_cfg["do"]["b0"] is None)

@@ -82,7 +82,6 @@ def _fit_spec(prior: PlantParams, names: Sequence[str] | None,
             raise ConfigError(f"--bound {n}: not a fitted parameter (--fit {','.join(chosen)})")
     if len(set(chosen)) != len(chosen):
         raise ConfigError("--fit: a parameter is named twice")
-
     return FitSpec(names=chosen, bounds=dict(bounds), front_end=front_end)
 
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.plant.full import FullPlant
+from ehss_rt.plant.full import COULOMB_V_MPS, FullPlant
 from ehss_rt.plant.params import PlantParams
 
 #: Fitted by default: effective bulk modulus, port width (orifice area gradient), load
@@ -127,12 +127,6 @@ class TestData:
     def t_s(self) -> np.ndarray:
         return self.time_s if self.time_s is not None else np.arange(self.n) * self.dt_s
 
-    def delays_s(self) -> list[float]:
-        """From each sample to the moment its command reached the valve."""
-        if np.ndim(self.delay_s) == 0:
-            return [float(self.delay_s)] * self.n
-        return np.asarray(self.delay_s, dtype=float).tolist()
-
 
 @dataclass(frozen=True)
 class FitSpec:
@@ -161,7 +155,7 @@ def simulate(params: PlantParams, test: TestData, p2_fraction: float = 0.5,
     out = [0.0] * test.n
     step = plant.step
     samples = test.t_s.tolist()
-    arrivals = [ts + d for ts, d in zip(samples, test.delays_s(), strict=True)]
+    arrivals = (test.t_s + test.delay_s).tolist()  # when each command reached the valve
     u_list = test.u_v.tolist()
     n = test.n
     u_now = 0.0  # the load was at rest at 0 V
@@ -188,8 +182,6 @@ def creeping_start(params: PlantParams, x0_m: float, v0_mps: float, p2_fraction:
     creep speed, A_a p1 - A_b p2 = b_l v + f_c v / (|v| + v_c) (the load's own mode,
     m_l v_c / f_c, is under a millisecond: it is there at once). Given the imbalance, the
     speed follows (a quadratic in v); else the force follows from v0_mps."""
-    from ehss_rt.plant.full import COULOMB_V_MPS
-
     vc = COULOMB_V_MPS
     if imbalance_n is None:
         force = params.b_l * v0_mps + params.f_c * v0_mps / (abs(v0_mps) + vc)

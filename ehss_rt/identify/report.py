@@ -13,6 +13,7 @@ import numpy as np
 
 from ehss_rt.identify.fit import FitResult, TestData
 from ehss_rt.plant.params import IDENTIFIED_MARK
+from ehss_rt.resources import config_path
 
 _LINE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_]*)\s*=\s*(?P<value>[^#]*?)\s*"
                    r"(?:#\s*(?P<comment>.*))?$")
@@ -47,10 +48,12 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
     ]
     body_started = False
     body = prior_text.splitlines()
-    absent = [k for k in fit.values if not any(_key_of(ln) == k for ln in body)]
+    present = {m.group("key") for m in map(_LINE.match, body) if m}
+    absent = [k for k in fit.values if k not in present]
     if absent:  # fitted, but the prior file leaves it out (an optional key)
+        shipped = units_of(config_path("plant-paper.toml").read_text())
         body += ["", "# --- fitted here, absent from the prior file ---"]
-        body += [f"{k} = 0.0  # [{OPTIONAL_UNITS.get(k, '-')}]" for k in absent]
+        body += [f"{k} = 0.0  # [{shipped.get(k, '-')}]" for k in absent]
     for line in body:
         m = _LINE.match(line)
         if not m:
@@ -79,15 +82,6 @@ def plant_file_text(prior_text: str, prior_name: str, fit: FitResult,
             new = _pad(line.split("#")[0].rstrip()) + f"# {unit}carried over from {prior_name}"
         lines.append(new)
     return "\n".join(lines) + "\n"
-
-
-#: Units of the parameter file's optional keys (ehss_rt.plant.params.OPTIONAL_KEYS).
-OPTIONAL_UNITS = {"f_c": "N", "u_db": "V"}
-
-
-def _key_of(line: str) -> str | None:
-    m = _LINE.match(line)
-    return m.group("key") if m else None
 
 
 def _pad(assignment: str) -> str:

@@ -14,11 +14,12 @@ from ehss_rt.plant.params import (
     PlantParams,
     coefficient_intervals,
     compare_intervals,
-    identified_by,
+    is_identified,
     load_params,
     params_from_mapping,
 )
 from ehss_rt.resources import config_path
+from ehss_rt.schema import ConfigError
 
 __all__ = [
     "FullPlant",
@@ -299,17 +300,17 @@ def b0_from_plant_file(plant_cfg: dict[str, Any]) -> float:
     configured as ``plant.parameters``, which must be one `ehss-rt identify` wrote (the rig's
     own plant, not the shipped reconstruction). The same open-loop test as the identification
     report's ``b0_mps_per_v``: that file, on the configured valve front end, no other override.
-    Raises ValueError (one line) for any other file or a gain that is not positive."""
+    Raises ConfigError (one line) for any other file or a gain that is not positive."""
     base_dir = plant_cfg.get("_base_dir") or None
     name = str(plant_cfg.get("parameters", PLANT_DEFAULTS["parameters"]))
     path = config_path(name, Path(base_dir) if base_dir else None)
-    if identified_by(path) is None:
-        raise ValueError(f"controller.do.b0 = 'from-plant-file': plant.parameters = {name!r} "
+    if not is_identified(path):
+        raise ConfigError(f"controller.do.b0 = 'from-plant-file': plant.parameters = {name!r} "
                          "was not written by `ehss-rt identify`; identify the rig's plant and "
                          "configure that file, or set controller.do.b0")
     b0 = identify_input_gain({"parameters": str(path),
                               "front_end": plant_cfg.get("front_end", "amplifier")})
     if not b0 > 0.0:
-        raise ValueError(f"controller.do.b0 = 'from-plant-file': the open-loop test on {name} "
+        raise ConfigError(f"controller.do.b0 = 'from-plant-file': the open-loop test on {name} "
                          f"gives {b0:.3g} m/s/V, no gain both ways; set controller.do.b0")
     return b0

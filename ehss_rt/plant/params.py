@@ -17,7 +17,7 @@ __all__ = [
     "coefficient_intervals",
     "compare_intervals",
     "load_params",
-    "identified_by",
+    "is_identified",
     "IDENTIFIED_MARK",
     "LAND_REL_TOL",
 ]
@@ -137,18 +137,15 @@ def load_params(name: str = "plant-paper.toml", base_dir: Path | str | None = No
     return _read_params(str(path), path.stat().st_mtime_ns)
 
 
-def identified_by(path: Path) -> str | None:
-    """How the parameter file at ``path`` was identified (its second header line, e.g.
-    "`ehss-rt identify` on 2026-12-18 from 5 open-loop test recordings"), or None for a file
-    `ehss-rt identify` did not write."""
+def is_identified(path: Path) -> bool:
+    """Whether `ehss-rt identify` wrote the parameter file at ``path`` (its two header lines:
+    IDENTIFIED_MARK, then "`ehss-rt identify` on <date> from ...")."""
     try:
         with open(path, encoding="utf-8") as fh:
             first, second = fh.readline(), fh.readline()
     except (OSError, UnicodeDecodeError):
-        return None
-    if not first.rstrip().endswith(IDENTIFIED_MARK) or "`ehss-rt identify`" not in second:
-        return None
-    return second.lstrip("# ").rstrip().rstrip(":")
+        return False
+    return first.rstrip().endswith(IDENTIFIED_MARK) and "`ehss-rt identify`" in second
 
 
 @functools.lru_cache(maxsize=64)

@@ -478,10 +478,7 @@ def make_laws(cfgs: Sequence[dict[str, Any]]) -> tuple[Any, np.ndarray]:
                 plant_cfg = {**cfgs[i]["plant"], "_base_dir": cfgs[i].get("_base_dir", "")}
                 key = f"{plant_cfg['_base_dir']}|{plant_cfg.get('parameters')}"
                 if key not in from_file:
-                    try:
-                        from_file[key] = b0_from_plant_file(plant_cfg)
-                    except ValueError as exc:
-                        raise ConfigError(str(exc)) from None
+                    from_file[key] = b0_from_plant_file(plant_cfg)
                 ctrl_cfgs[i] = {**c, "do": {**c["do"], "b0": from_file[key]}}
         need = [i for i, c in enumerate(ctrl_cfgs) if c["do"]["b0"] is None]
         if need:
