@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from ehss_rt.config import ConfigError, load_config
-from ehss_rt.safety import EXIT_DRIVER_ERROR, EXIT_VALVE_NOT_SAFE
+from ehss_rt.core.safety import EXIT_DRIVER_ERROR, EXIT_VALVE_NOT_SAFE
 
 EXIT_CONFIG = 2
 
@@ -235,7 +235,7 @@ def _start_status(args: argparse.Namespace, cfg: dict[str, Any]) -> Any:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from ehss_rt.recorder import read_events
+    from ehss_rt.core.recorder import read_events
     from ehss_rt.report import control_metrics, export_csv, export_mat, plot
 
     path = Path(args.recording)

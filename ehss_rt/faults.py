@@ -369,9 +369,9 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
     from pathlib import Path
 
     from ehss_rt.config import load_config
-    from ehss_rt.recorder import read_recording
+    from ehss_rt.core.recorder import read_recording
+    from ehss_rt.core.safety import EXIT_VALVE_NOT_SAFE, TRIP_EXIT_CODES
     from ehss_rt.runner import run
-    from ehss_rt.safety import EXIT_VALVE_NOT_SAFE, TRIP_EXIT_CODES
 
     sets = [f"loop.duration_s={RUN_S}", "loop.clock=real", "record.enabled=true",
             "safety.frozen_cycles=50", "safety.tail_s=0.2", "loop.overrun_startup_cycles=20"]

@@ -8,12 +8,12 @@ import shutil
 import subprocess
 from typing import Any
 
-from ehss_rt import rt
+from ehss_rt.core import rt
+from ehss_rt.core.loop import Loop
+from ehss_rt.core.recorder import NullRecorder
+from ehss_rt.core.safety import Supervisor
 from ehss_rt.drivers.base import OK, PositionSample
-from ehss_rt.loop import Loop
-from ehss_rt.recorder import NullRecorder
 from ehss_rt.runner import percentile_from_hist, timing_summary
-from ehss_rt.safety import Supervisor
 
 
 class _IdleIO:

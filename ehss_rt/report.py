@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.recorder import read_events, read_recording
-from ehss_rt.safety import RUNNING, STOPPING
+from ehss_rt.core.recorder import read_events, read_recording
+from ehss_rt.core.safety import RUNNING, STOPPING
 
 
 def _columns(header: dict[str, Any], data: np.ndarray) -> dict[str, np.ndarray]:

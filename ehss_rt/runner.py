@@ -15,13 +15,14 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from ehss_rt import drivers, rt
+from ehss_rt import drivers
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError, public
+from ehss_rt.core import rt
+from ehss_rt.core.loop import COLUMNS, Loop, LoopStats, StopRequests
+from ehss_rt.core.safety import Supervisor
 from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
-from ehss_rt.loop import COLUMNS, Loop, LoopStats, StopRequests
 from ehss_rt.reference import make_reference
-from ehss_rt.safety import Supervisor
 
 log = get_logger("ehss_rt.run")
 
@@ -228,7 +229,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     recorder: Any
     path: Path | None = None
     if cfg["record"]["enabled"]:
-        from ehss_rt.recorder import Recorder
+        from ehss_rt.core.recorder import Recorder
 
         path = Path(record_path or cfg["record"]["path"] or default_recording_path(cfg))
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -33,7 +33,7 @@ def pin_away(pid: int, loop_cpu: int) -> bool:
     """Keep process ``pid`` off the loop's CPU (its numpy reads and terminal writes would
     delay the loop's wake-ups); True when the mask was set. Started before the loop pins
     itself, the child inherited every CPU."""
-    from ehss_rt.rt import cpus_away_from
+    from ehss_rt.core.rt import cpus_away_from
 
     others = cpus_away_from(loop_cpu)
     if others is None:
@@ -46,7 +46,7 @@ def pin_away(pid: int, loop_cpu: int) -> bool:
 
 
 def _header(path: str) -> dict[str, Any] | None:
-    from ehss_rt.recorder import read_header
+    from ehss_rt.core.recorder import read_header
 
     try:
         return read_header(path)
@@ -55,7 +55,7 @@ def _header(path: str) -> dict[str, Any] | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ehss_rt.safety import STATE_NAMES
+    from ehss_rt.core.safety import STATE_NAMES
 
     p = argparse.ArgumentParser()
     p.add_argument("path")

@@ -10,7 +10,7 @@ import pytest
 import scipy.io
 
 from ehss_rt.config import ConfigError
-from ehss_rt.recorder import read_recording
+from ehss_rt.core.recorder import read_recording
 
 
 def test_virtual_bench_run_settles_without_trip(cli, tmp_path: Path):

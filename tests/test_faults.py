@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ehss_rt.core.recorder import read_header, read_recording
+from ehss_rt.core.safety import DONE, TRIPPED
 from ehss_rt.faults import EXPECTED_EXIT, KINDS, parse_faults, run_case
-from ehss_rt.recorder import read_header, read_recording
-from ehss_rt.safety import DONE, TRIPPED
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -113,7 +113,7 @@ def test_sigterm_at_random_moments_always_ends_safe_with_a_readable_recording(tm
 
 def test_the_matrix_fails_a_row_whose_trip_does_not_make_the_valve_safe(tmp_path: Path,
                                                                         monkeypatch):
-    from ehss_rt.safety import Supervisor
+    from ehss_rt.core.safety import Supervisor
 
     real_trip = Supervisor._trip
 

@@ -27,8 +27,8 @@ from ivp_reference import closed_loop, settling_time_s
 from ehss_rt.config import load_config
 from ehss_rt.control import SuperTwisting
 from ehss_rt.control.sta_do import B0_DEFAULT
+from ehss_rt.core.recorder import read_recording
 from ehss_rt.plant import make_plant
-from ehss_rt.recorder import read_recording
 from ehss_rt.report import control_metrics
 from ehss_rt.runner import run
 

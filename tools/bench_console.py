@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.recorder import column, read_recording
+from ehss_rt.core.recorder import column, read_recording
 
 SECRET = "bench-console-token"
 WARMUP_S = 8.0  # loop time for the console and the browser to come up, not measured

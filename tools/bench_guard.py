@@ -108,7 +108,7 @@ def bench_calls(n: int) -> dict[str, Any]:
 
 
 def bench_loop(seconds: float, repeats: int) -> dict[str, Any]:
-    from ehss_rt.recorder import read_recording
+    from ehss_rt.core.recorder import read_recording
     from ehss_rt.runner import run, timing_summary
 
     cfg = load_config(None, ["loop.clock=virtual", f"loop.duration_s={seconds}",

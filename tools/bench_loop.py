@@ -23,7 +23,7 @@ import numpy as np
 
 from ehss_rt import latency
 from ehss_rt.config import load_config
-from ehss_rt.recorder import read_recording
+from ehss_rt.core.recorder import read_recording
 from ehss_rt.runner import run, timing_summary
 
 PHASES = ("read_us", "control_us", "safety_us", "write_us", "record_us", "tet_us",

@@ -2,7 +2,7 @@
 recording off, on (writer process), and with a writer thread for comparison.
 
 Each cycle does ~busy_us of pure-Python work, then appends a 24-column row the way
-ehss_rt.loop does (24 positional floats). Cycles run back to back on a virtual 1 kHz
+ehss_rt.core.loop does (24 positional floats). Cycles run back to back on a virtual 1 kHz
 schedule (``--paced`` sleeps to real 1 ms deadlines instead). Modes are interleaved in
 rounds, each round opening a fresh recorder, so drift of the machine's load hits all modes
 alike; "off_b" is a second "off" whose ratio to "off" shows the noise floor. Prints one JSON
@@ -30,7 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ehss_rt.recorder import NullRecorder, Recorder, encode_header
+from ehss_rt.core.recorder import NullRecorder, Recorder, encode_header
 
 NCOLS = 24
 COLUMNS = [f"c{i}" for i in range(NCOLS)]

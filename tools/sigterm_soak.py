@@ -21,8 +21,8 @@ from pathlib import Path
 
 
 def main() -> None:
-    from ehss_rt.recorder import read_recording
-    from ehss_rt.safety import DONE, TRIPPED
+    from ehss_rt.core.recorder import read_recording
+    from ehss_rt.core.safety import DONE, TRIPPED
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--runs", type=int, default=100)

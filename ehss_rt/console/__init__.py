@@ -3,7 +3,7 @@
 ``ehss-rt run --console [HOST:]PORT`` starts :mod:`ehss_rt.console.server` as a separate
 process (fork+exec, like the recorder's writer). It watches the loop by tailing the
 recording the writer process produces, and hands parameter changes to the loop through
-:mod:`ehss_rt.console.mailbox`, a shared-memory slot the loop polls with one byte compare
+:mod:`ehss_rt.core.mailbox`, a shared-memory slot the loop polls with one byte compare
 per cycle. Nothing the console or a browser does can make the cycle wait.
 
 This module is the loop process's side: options, the launch and the hand-shake.

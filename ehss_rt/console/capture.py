@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.console.stream import RowRing
-from ehss_rt.recorder import RESERVED_KEYS, encode_header
+from ehss_rt.core.recorder import RESERVED_KEYS, encode_header
 
 EDGES = ("rising", "falling", "either")
 MODES = ("single", "normal")

@@ -12,9 +12,9 @@ from typing import Any
 
 from ehss_rt.config import public
 from ehss_rt.console import ConsoleOptions, ConsoleProcess, announce
-from ehss_rt.console.mailbox import Mailbox
 from ehss_rt.console.paramsets import dumps, live_config
 from ehss_rt.console.tunables import bind, declared
+from ehss_rt.core.mailbox import Mailbox
 from ehss_rt.log import get_logger
 
 log = get_logger("ehss_rt.console")

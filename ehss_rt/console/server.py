@@ -27,13 +27,13 @@ from aiohttp import WSMsgType, web
 
 from ehss_rt.console import is_loopback
 from ehss_rt.console.capture import Capture, TriggerSpec
-from ehss_rt.console.mailbox import APPLIED, REFUSED_STATE, MailboxClient
 from ehss_rt.console.paramsets import changes_from, diff, dumps, live_config
 from ehss_rt.console.stream import LIVE_CHANNELS, Tail, UdpStream, decimate
 from ehss_rt.console.tunables import ChangeError, Tunable, check_changes
+from ehss_rt.core.mailbox import APPLIED, REFUSED_STATE, MailboxClient
+from ehss_rt.core.recorder import read_events
+from ehss_rt.core.safety import RUNNING, STARTING, STATE_NAMES
 from ehss_rt.log import get_logger
-from ehss_rt.recorder import read_events
-from ehss_rt.safety import RUNNING, STARTING, STATE_NAMES
 
 log = get_logger("ehss_rt.console")
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.recorder import read_header
+from ehss_rt.core.recorder import read_header
 
 #: What the page and the WebSocket show (the recording has every column).
 LIVE_CHANNELS = ("reference_m", "position_m", "error_m", "u_cmd_v", "u_out_v", "u_applied_v",

@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ehss_rt.config import REFERENCE, SAFETY
-from ehss_rt.console.mailbox import Binding
+from ehss_rt.core.mailbox import Binding
 
 # tighten: "down" = may only decrease while live, "up" = may only increase.
 

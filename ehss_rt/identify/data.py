@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from ehss_rt.control.open_loop import COAST, EXCITE, FAILED, REST, STOPPED
+from ehss_rt.core.loop import FLAG_OVERRUN, FLAG_SKIPPED
+from ehss_rt.core.recorder import read_recording
+from ehss_rt.core.safety import RUNNING, STOPPING, TRIPPED
 from ehss_rt.identify.fit import TestData
-from ehss_rt.loop import FLAG_OVERRUN, FLAG_SKIPPED
-from ehss_rt.recorder import read_recording
-from ehss_rt.safety import RUNNING, STOPPING, TRIPPED
 from ehss_rt.schema import ConfigError
 
 MIN_SEGMENT_S = 0.3  # shorter than the slowest lag it should show, and nothing is learnt

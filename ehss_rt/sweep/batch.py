@@ -36,7 +36,7 @@ from ehss_rt.runner import command_limit
 TRIP_NONE, TRIP_POSITION, TRIP_VELOCITY, TRIP_NOT_FINITE, TRIP_REFUSED = 0, 1, 2, 3, 4
 TRIP_NAMES = ("", "position_limit", "velocity_limit", "not_finite", "refused")
 
-STARTING, RUNNING, TRIPPED = 0, 1, 3  # ehss_rt.safety's states that a sweep point can be in
+STARTING, RUNNING, TRIPPED = 0, 1, 3  # ehss_rt.core.safety's states that a sweep point can be in
 
 # Keys whose value shapes the computation: one batch holds points that agree on all of them.
 STRUCTURE_KEYS: tuple[tuple[str, ...], ...] = (
@@ -509,10 +509,10 @@ def make_laws(cfgs: Sequence[dict[str, Any]]) -> tuple[Any, np.ndarray]:
 
 
 class Supervisors:
-    """The Supervisor's limits for every point (read from ehss_rt.safety.Supervisor)."""
+    """The Supervisor's limits for every point (read from ehss_rt.core.safety.Supervisor)."""
 
     def __init__(self, cfgs: Sequence[dict[str, Any]], dt_s: float) -> None:
-        from ehss_rt.safety import Supervisor
+        from ehss_rt.core.safety import Supervisor
 
         sups = []
         for cfg in cfgs:  # as the runner builds it: the one command limit of the run

@@ -11,7 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ehss_rt.config import load_config
-from ehss_rt.console.mailbox import (
+from ehss_rt.console.server import strict_json
+from ehss_rt.console.tunables import ChangeError, check_changes, declared
+from ehss_rt.control import LevantDifferentiator, Pid, StaDo, SuperTwisting
+from ehss_rt.core.mailbox import (
     ACK_CYCLE,
     ACK_SEQ,
     ACK_STATUS,
@@ -22,11 +25,8 @@ from ehss_rt.console.mailbox import (
     Mailbox,
     MailboxClient,
 )
-from ehss_rt.console.server import strict_json
-from ehss_rt.console.tunables import ChangeError, check_changes, declared
-from ehss_rt.control import LevantDifferentiator, Pid, StaDo, SuperTwisting
+from ehss_rt.core.safety import RUNNING, STARTING, TRIPPED
 from ehss_rt.reference import Sine
-from ehss_rt.safety import RUNNING, STARTING, TRIPPED
 
 
 class FakeSupervisor:
@@ -255,7 +255,7 @@ def test_every_gain_tunable_reaches_the_law(kind):
 
 
 def test_a_recording_written_again_starts_a_new_event_stream(tmp_path):
-    from ehss_rt.recorder import Recorder, events_path, read_events
+    from ehss_rt.core.recorder import Recorder, events_path, read_events
 
     path = tmp_path / "r.ehrec"
     for run in range(2):

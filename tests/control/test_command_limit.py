@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ehss_rt.config import ConfigError, load_config
-from ehss_rt.recorder import read_recording
+from ehss_rt.core.recorder import read_recording
 from ehss_rt.runner import command_limit
 
 CONFIG = Path(__file__).resolve().parents[2] / "config"

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from ehss_rt.config import load_config
-from ehss_rt.recorder import read_recording
+from ehss_rt.core.recorder import read_recording
 from ehss_rt.runner import run
 
 

@@ -313,7 +313,7 @@ def test_an_empty_reply_to_the_fault_input_read_is_a_valve_fault_not_an_exceptio
 def test_a_run_whose_valve_refuses_safe_exits_8_and_says_so_everywhere(capfd,
                                                                        tmp_path: Path) -> None:
     from ehss_rt import cli
-    from ehss_rt.recorder import read_recording
+    from ehss_rt.core.recorder import read_recording
 
     with RefusingCoupler(REST_CODE, refuse_after_s=1.0) as coupler:
         rec = tmp_path / "r.ehrec"

@@ -97,7 +97,7 @@ def _error_since_enable(recording: Path) -> tuple[Any, Any]:
     """(t since enable [s], position error [m]) from a recording."""
     import numpy as np
 
-    from ehss_rt.recorder import read_recording
+    from ehss_rt.core.recorder import read_recording
 
     header, data = read_recording(recording)
     col = {name: data[:, i] for i, name in enumerate(header["columns"])}

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from identify_helpers import TRANSMITTER, check_recovered, run_cli, write_perturbed
 
+from ehss_rt.core.recorder import read_recording
+from ehss_rt.core.safety import TRIPPED
 from ehss_rt.plant import load_params
-from ehss_rt.recorder import read_recording
-from ehss_rt.safety import TRIPPED
 
 # A corner of a +-50 % box around the shipped values (the fit's own box is x10 either way).
 CORNER = {"beta": 1.5, "omega": 0.5, "b_l": 1.5, "i_fs": 1.5, "tau": 0.5}

@@ -16,10 +16,10 @@ from ehss_rt.drivers.base import PositionSample
 from ehss_rt.drivers.sim import SimPlant
 
 from ehss_rt.config import load_config
-from ehss_rt.loop import COLUMNS
-from ehss_rt.recorder import read_header, read_recording
+from ehss_rt.core.loop import COLUMNS
+from ehss_rt.core.recorder import read_header, read_recording
+from ehss_rt.core.safety import DONE, RUNNING, TRIPPED
 from ehss_rt.runner import run
-from ehss_rt.safety import DONE, RUNNING, TRIPPED
 
 # For tests about something else than timing: a loaded CI machine must not end them early.
 LENIENT_OVERRUNS = ["--set", "loop.overrun_max_consecutive=1000000",
@@ -399,11 +399,11 @@ class _SlowRecorder:
 
 
 def test_tet_is_wake_to_write_plus_the_previous_cycles_record_time():
-    from ehss_rt import rt
     from ehss_rt.control import make_controller
-    from ehss_rt.loop import Loop
+    from ehss_rt.core import rt
+    from ehss_rt.core.loop import Loop
+    from ehss_rt.core.safety import Supervisor
     from ehss_rt.reference import make_reference
-    from ehss_rt.safety import Supervisor
 
     cfg = _cfg("controller.do.b0=0.0078")
     plant = SimPlant(cfg["sensor"], cfg)

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ehss_rt.config import SAFETY
-from ehss_rt.safety import DONE, RUNNING, STARTING, STOPPING, TRIPPED, Supervisor
+from ehss_rt.core.safety import DONE, RUNNING, STARTING, STOPPING, TRIPPED, Supervisor
 
 DT = 1e-3
 

@@ -1,6 +1,6 @@
 """Writer process of the run recorder: drains the shared-memory ring into the recording file.
 
-Started by :meth:`ehss_rt.recorder.Recorder.open` as ``python -m ehss_rt.recorder_writer``
+Started by :meth:`ehss_rt.core.recorder.Recorder.open` as ``python -m ehss_rt.core.recorder_writer``
 (fork+exec through subprocess, never a bare fork of the real-time process). It imports only
 the standard library so that it starts fast and shares nothing with the controller.
 
@@ -191,7 +191,7 @@ def run(shm_name: str, path: str, nslots: int, row_bytes: int, ppid: int,
         os.fsync(fd)
         events.close()
     except OSError as exc:  # disk full, I/O error: the rows so far stay whole and readable
-        print(f"ehss_rt.recorder_writer: {path}: {exc}", file=sys.stderr)
+        print(f"ehss_rt.core.recorder_writer: {path}: {exc}", file=sys.stderr)
         status = 1
     finally:
         ring.release()
@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     # never cut its final drain short.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
-    p = argparse.ArgumentParser(prog="python -m ehss_rt.recorder_writer")
+    p = argparse.ArgumentParser(prog="python -m ehss_rt.core.recorder_writer")
     p.add_argument("--shm", required=True)
     p.add_argument("--path", required=True)
     p.add_argument("--slots", type=int, required=True)

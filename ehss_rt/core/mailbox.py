@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
-from ehss_rt.safety import STATE_NAMES, STOPPING
+from ehss_rt.core.safety import STATE_NAMES, STOPPING
 
 SIZE = 4096
 MAX_ENTRIES = 32

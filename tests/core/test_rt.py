@@ -12,9 +12,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from ehss_rt import rt
 from ehss_rt.config import load_config
-from ehss_rt.recorder import Recorder
+from ehss_rt.core import rt
+from ehss_rt.core.recorder import Recorder
 from ehss_rt.runner import run
 from ehss_rt.status import pin_away, start_status_process
 

@@ -18,7 +18,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehss_rt.recorder import (
+from ehss_rt.core.recorder import (
     MAGIC,
     SHM_PREFIX,
     NullRecorder,
@@ -247,7 +247,7 @@ def test_writer_killed_keeps_whole_rows(tmp_path: Path) -> None:
 
 CHILD = r"""
 import os, sys, time
-from ehss_rt.recorder import Recorder
+from ehss_rt.core.recorder import Recorder
 path, fork_holder = sys.argv[1], sys.argv[2] == "1"
 rec = Recorder(path, ["k", "t"] + [f"x{i}" for i in range(20)], {"test": "sigkill"}).open()
 if fork_holder:

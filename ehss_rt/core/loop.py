@@ -23,7 +23,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from ehss_rt.safety import TRIPPED, Supervisor
+from ehss_rt.core.safety import TRIPPED, Supervisor
 
 COLUMNS = (
     "t_s", "cycle", "reference_m", "position_m", "error_m", "u_cmd_v", "u_out_v",
@@ -152,10 +152,10 @@ class Loop:
         self.work_injector = work_injector  # fault injection: extra work inside the cycle
         self.stop = stop or StopRequests()
         self.stop_baseline = stop_baseline  # stops counted before this run are not its own
-        # Live parameter changes (ehss_rt.console.mailbox): without a console, a byte that
+        # Live parameter changes (ehss_rt.core.mailbox): without a console, a byte that
         # never changes, so the cycle is the same code either way.
         if mailbox is None:
-            from ehss_rt.console.mailbox import NullMailbox
+            from ehss_rt.core.mailbox import NullMailbox
 
             mailbox = NullMailbox()
         self.mailbox = mailbox

@@ -38,7 +38,7 @@ Flags, indices and enum states are stored as float64 too (exact for integers < 2
 Real-time design
 ----------------
 The control loop is the single producer of a ring of fixed-size rows in
-``multiprocessing.shared_memory``; :mod:`ehss_rt.recorder_writer`, started with
+``multiprocessing.shared_memory``; :mod:`ehss_rt.core.recorder_writer`, started with
 ``subprocess`` ((v)fork+exec, never a bare fork of a process that may hold locks or have
 locked its memory), is the single consumer. A writer thread in the loop's process would
 compete for the GIL and could hold it for milliseconds; a process cannot. ``append`` never
@@ -71,7 +71,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from ehss_rt.recorder_writer import (
+from ehss_rt.core.recorder_writer import (
     CONTROL_BYTES,
     FLUSH_INTERVAL_S,
     HEAD_INDEX,
@@ -243,7 +243,8 @@ def _make_appender(rec: Recorder, pack_into: Callable[..., None], ring: memoryvi
     names = ", ".join(f"v{i}" for i in range(row_bytes // 8))
     src = _APPENDER_TEMPLATE.format(names=names, head_index=HEAD_INDEX)
     namespace: dict[str, Any] = {}
-    exec(compile(src, f"<ehss_rt.recorder append, {row_bytes // 8} columns>", "exec"), namespace)
+    exec(compile(src, f"<ehss_rt.core.recorder append, {row_bytes // 8} columns>", "exec"),
+         namespace)
     fn: Callable[..., None] = namespace["factory"](rec, pack_into, ring, ctrl, nslots,
                                                     row_bytes)
     fn.__doc__ = "Append one row (exactly one value per column); never blocks."
@@ -419,7 +420,7 @@ class Recorder:
             env["PYTHONPATH"] = os.pathsep.join(
                 p for p in (str(root), env.get("PYTHONPATH")) if p)
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "ehss_rt.recorder_writer", "--shm", name,
+            [sys.executable, "-m", "ehss_rt.core.recorder_writer", "--shm", name,
              "--path", os.path.abspath(self.path), "--slots", str(self.nslots),
              "--row-bytes", str(self.row_bytes), "--ppid", str(os.getpid()),
              "--flush-interval", str(FLUSH_INTERVAL_S),
