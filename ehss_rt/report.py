@@ -10,6 +10,7 @@ import numpy as np
 
 from ehss_rt.core.recorder import read_events, read_recording
 from ehss_rt.core.safety import RUNNING, STOPPING
+from ehss_rt.core.signals import unit_of
 
 
 def _columns(header: dict[str, Any], data: np.ndarray) -> dict[str, np.ndarray]:
@@ -129,5 +130,8 @@ def export_mat(path: str | Path, mat_path: str | Path) -> str:
     variables: dict[str, Any] = {name: data[:, i].reshape(-1, 1)
                                  for i, name in enumerate(header["columns"])}
     variables["header_json"] = json.dumps(header, default=str)
+    # One struct field per column: its unit (from the recording's header; a recording of an
+    # earlier release has none, and gets the signal table's).
+    variables["units"] = {name: unit_of(header.get("units"), name) for name in header["columns"]}
     savemat(mat_path, variables, do_compression=True)
     return str(mat_path)

@@ -18,8 +18,9 @@ from typing import Any
 from ehss_rt import drivers
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError, public
 from ehss_rt.core import rt
-from ehss_rt.core.loop import COLUMNS, Loop, LoopStats, StopRequests
+from ehss_rt.core.loop import Loop, LoopStats, StopRequests
 from ehss_rt.core.safety import Supervisor
+from ehss_rt.core.signals import COLUMNS, UNITS
 from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
 from ehss_rt.reference import make_reference
@@ -259,7 +260,7 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
         "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
         "controller_resolved": controller_cfg, "command_limit": limit.as_dict(),
-        **(header_extra or {}),
+        "units": UNITS, **(header_extra or {}),
     }
     rt_status = rt.RtStatus()
     stats: LoopStats

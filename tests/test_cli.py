@@ -40,6 +40,9 @@ def test_report_exports_mat_and_csv(cli, tmp_path: Path):
     mat = scipy.io.loadmat(tmp_path / "r.mat")
     assert np.array_equal(mat["position_m"].ravel(), data[:, header["columns"].index("position_m")])
     assert json.loads(str(mat["header_json"][0]))["columns"] == header["columns"]
+    # Units travel with the recording: its header and the .mat's units struct.
+    assert header["units"]["position_m"] == "m" and header["units"]["u_applied_v"] == "V"
+    assert str(mat["units"]["tet_us"][0, 0][0]) == "us"
     lines = (tmp_path / "r.csv").read_text().splitlines()
     assert lines[0].split(",") == header["columns"]
     assert len(lines) == 1 + len(data) == 2001

@@ -35,7 +35,7 @@ def test_trace_takes_every_column_of_the_loop() -> None:
     the loop must be added there too (or the run fails at its first cycle)."""
     import inspect
 
-    from ehss_rt.core.loop import COLUMNS
+    from ehss_rt.core.signals import COLUMNS
     from ehss_rt.metrics import MetricsTrace
 
     params = tuple(inspect.signature(MetricsTrace(1).appender()).parameters)

@@ -19,11 +19,7 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.core.recorder import read_header
-
-#: What the page and the WebSocket show (the recording has every column).
-LIVE_CHANNELS = ("reference_m", "position_m", "error_m", "u_cmd_v", "u_out_v", "u_applied_v",
-                 "s", "velocity_est_mps", "rho_hat", "tet_us", "wake_latency_us",
-                 "sensor_status")
+from ehss_rt.core.signals import LIVE_CHANNELS
 
 
 def wait_header(path: str, timeout_s: float = 30.0) -> dict[str, Any]:

@@ -25,13 +25,6 @@ from typing import Any
 
 from ehss_rt.core.safety import TRIPPED, Supervisor
 
-COLUMNS = (
-    "t_s", "cycle", "reference_m", "position_m", "error_m", "u_cmd_v", "u_out_v",
-    "u_applied_v", "s", "velocity_est_mps", "rho_hat", "read_us", "control_us", "safety_us",
-    "write_us", "record_us", "tet_us", "wake_latency_us", "sample_age_us", "sensor_status",
-    "state", "flags", "overruns", "skipped",
-)
-
 FLAG_OVERRUN = 1
 FLAG_SKIPPED = 2
 FLAG_WRITE_FAILED = 4

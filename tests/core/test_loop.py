@@ -16,9 +16,9 @@ from ehss_rt.drivers.base import PositionSample
 from ehss_rt.drivers.sim import SimPlant
 
 from ehss_rt.config import load_config
-from ehss_rt.core.loop import COLUMNS
 from ehss_rt.core.recorder import read_header, read_recording
 from ehss_rt.core.safety import DONE, RUNNING, TRIPPED
+from ehss_rt.core.signals import COLUMNS
 from ehss_rt.runner import run
 
 # For tests about something else than timing: a loaded CI machine must not end them early.
