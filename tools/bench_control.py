@@ -5,7 +5,10 @@ signal (0.1 m +- 1 mm sine plus a slow drift, 1 kHz), every call timed with
 time.perf_counter_ns; median and p99 are reported in microseconds, next to baselines measured
 in the same run: back-to-back perf_counter_ns calls (timer overhead) and a call of an empty
 method with the same signature.  ``batch_mean_us`` times batches of 1000 calls with one timer
-pair (no per-call timer overhead).  Usage: python tools/bench_control.py [--steps N]
+pair (no per-call timer overhead).  Every call is told one period, as the loop tells it when
+it skipped none; ``after_gap_us`` is the median cost of a step told ``GAPS`` periods (every
+p-th sample of the same signal: the differentiator substeps such a gap, the others add it in
+closed form).  Usage: python tools/bench_control.py [--steps N]
 """
 
 from __future__ import annotations
@@ -24,12 +27,14 @@ from typing import Any
 from ehss_rt.control import make_controller
 
 DT_S = 1e-3
+GAPS = (2, 11, 101)  # periods told after a stall (1 + the periods skipped)
 
 
 class _Empty:
     __slots__ = ()
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = math.nan) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = math.nan,
+             periods: int = 1) -> float:
         return 0.0
 
 
@@ -48,7 +53,7 @@ def _per_call(step: Callable[..., float], xs: list[float], vs: list[float]) -> d
         x = xs[k]
         v = vs[k]
         t0 = clock()
-        step(ref, x, v)
+        step(ref, x, v, 1)
         dts[k] = clock() - t0
     s = sorted(dts)
     # batches: one timer pair per 1000 calls
@@ -57,7 +62,7 @@ def _per_call(step: Callable[..., float], xs: list[float], vs: list[float]) -> d
     for b in range(0, n - batch + 1, batch):
         t0 = clock()
         for k in range(b, b + batch):
-            step(ref, xs[k], vs[k])
+            step(ref, xs[k], vs[k], 1)
         means.append((clock() - t0) / batch)
     return {
         "median_us": s[n // 2] / 1000.0,
@@ -65,6 +70,19 @@ def _per_call(step: Callable[..., float], xs: list[float], vs: list[float]) -> d
         "max_us": s[-1] / 1000.0,
         "batch_mean_us": statistics.median(means) / 1000.0,
     }
+
+
+def _after_gap(step: Callable[..., float], xs: list[float], vs: list[float], periods: int,
+               calls: int = 2000) -> float:
+    """Median cost of a step told ``periods``, stepping every ``periods``-th sample."""
+    clock = time.perf_counter_ns
+    dts = []
+    ref = 0.1
+    for k in range(0, min(len(xs), calls * periods), periods):
+        t0 = clock()
+        step(ref, xs[k], vs[k], periods)
+        dts.append(clock() - t0)
+    return statistics.median(dts) / 1000.0
 
 
 def _timer_overhead(n: int) -> dict[str, float]:
@@ -115,6 +133,11 @@ def main(argv: list[str] | None = None) -> int:
         ctrl = make_controller(cfg, DT_S)
         ctrl.reset()
         out["laws"][name] = _per_call(ctrl.step, xs, vs)
+        gaps = {}
+        for periods in GAPS:
+            ctrl.reset()
+            gaps[str(periods)] = _after_gap(ctrl.step, xs, vs, periods)
+        out["laws"][name]["after_gap_us"] = gaps
     json.dump(out, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0

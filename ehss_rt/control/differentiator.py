@@ -38,6 +38,18 @@ against the implicit equations above in tests/control/test_differentiator.py: th
 Initialisation: on the first sample after ``reset()`` z is set to f (and v to 0), so a
 measurement that does not start at 0 (the rig starts at 0.05 m) does not produce a start-up
 transient of order lambda sqrt(f0).
+
+Elapsed time: ``step(f, periods)`` is told the sample periods since the previous sample (1
+when none was skipped).  One explicit Euler step over a gap of p periods would hold sgn(e)
+and the derivative estimate over all of it: v would move by p h alpha (0.11 m/s after a 0.1 s
+stall, ten times the rig's velocities) and z by p h u, an overshoot the next samples then
+chatter out.  Instead the gap is substepped in whole periods at the law's own h (the same
+step as every other sample, so the same stability and accuracy), fed the measurement
+interpolated linearly from the last sample to this one: the one assumption a gap allows, and
+the one that makes the estimate after it the slope over the gap, within L p h / 2 of the
+true derivative.  At most ``MAX_SUBSTEPS`` periods are substepped (each costs about a
+microsecond, and a gap that long is already a stall of its own); a longer gap restarts the
+differentiator on the gap's slope: u = v = (f - f_last) / (p h), z = f + h u.
 """
 
 from __future__ import annotations
@@ -46,6 +58,7 @@ from math import copysign, isfinite, nan, sqrt
 
 DISCRETIZATIONS = ("euler", "implicit")
 L_DEFAULT = 1.0  # m/s^2, bound on |x_l''| for the rig; see the module docstring
+MAX_SUBSTEPS = 200  # periods of a gap substepped; a longer gap restarts on its slope
 
 
 class LevantDifferentiator:
@@ -64,7 +77,8 @@ class LevantDifferentiator:
         "z",
         "v",
         "u",
-        "_started",
+        "f",
+        "started",
     )
 
     def __init__(
@@ -100,7 +114,8 @@ class LevantDifferentiator:
         self.z = 0.0
         self.v = 0.0
         self.u = nan
-        self._started = False
+        self.f = nan  # the last sample
+        self.started = False
 
     def set_bound(self, L: float) -> None:
         """A new bound L (live tuning) with lambda = 1.5 sqrt(L), alpha = 1.1 L as at
@@ -114,12 +129,15 @@ class LevantDifferentiator:
         self._h2alpha = self.dt_s * self.dt_s * self.alpha
         self._halpha = self.dt_s * self.alpha
 
-    def step(self, f: float) -> float:
+    def step(self, f: float, periods: int = 1) -> float:
         # Eq. 40
-        if not self._started:
+        if not self.started:
             self.z = f
             self.v = 0.0
-            self._started = True
+            self.started = True
+        elif periods > 1 and self._bridge(f, periods):
+            return self.u
+        self.f = f
         h = self.dt_s
         z = self.z
         v = self.v
@@ -151,6 +169,25 @@ class LevantDifferentiator:
         self.v = v
         self.u = u
         return u
+
+    def _bridge(self, f: float, periods: int) -> bool:
+        """The gap before sample ``f``: its periods - 1 missing samples, interpolated; True
+        when the gap was too long and the differentiator restarted on ``f`` instead (the
+        step is then done: z predicts the next sample, u = v = the gap's slope)."""
+        f_last = self.f
+        if periods - 1 > MAX_SUBSTEPS:
+            slope = (f - f_last) / (periods * self.dt_s)
+            self.z = f + self.dt_s * slope
+            self.v = slope
+            self.u = slope
+            self.f = f
+            return True
+        df = (f - f_last) / periods
+        j = 1
+        while j < periods:
+            self.step(f_last + j * df)
+            j += 1
+        return False
 
 
 def differentiator_for(dt_s: float, given: LevantDifferentiator | None = None

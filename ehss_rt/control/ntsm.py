@@ -14,6 +14,8 @@ differentiator on the position (``velocity="differentiator"``, output feedback),
 simulation only, from the true load velocity passed to ``step`` (``velocity="true"``); in that
 mode a NaN velocity counts as 0 (surface reduces to s2 = e) rather than poisoning the command.
 The STA core (discretisation, anti-windup) is :class:`ehss_rt.control.sta.SuperTwisting`.
+``periods`` (sample periods since the previous step) goes to the differentiator and the STA,
+which bridge a gap as their modules describe.
 """
 
 from __future__ import annotations
@@ -91,15 +93,16 @@ class NtsmSta:
         if beta1 is not None:
             self.beta1 = float(beta1)
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
+             periods: int = 1) -> float:
         if self._true_velocity:
             xdot = velocity_mps if velocity_mps == velocity_mps else 0.0
         else:
-            xdot = self.diff.step(position_m)  # Eq. 40
+            xdot = self.diff.step(position_m, periods)  # Eq. 40
             self.velocity_est_mps = xdot
         e = position_m - reference_m
         self.e_m = e
         edot = xdot - self.reference_rate_mps
         s2 = e + self.beta1 * copysign(abs(edot) ** _FIVE_THIRDS, edot)  # Eq. 43
         self.s = s2
-        return self.sta.update(s2, 0.0)  # Eq. 44
+        return self.sta.update(s2, 0.0, periods)  # Eq. 44

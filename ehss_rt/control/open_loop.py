@@ -17,6 +17,12 @@ Phases, recorded in the ``s`` column (and the velocity estimate in ``velocity_es
   ``return_timeout_s``; 0 V, and the same controlled stop.
 
 Not a feedback law during the excitation: that is the point of the test.
+
+Elapsed time: every duration above is counted in sample periods, and ``step(..., periods)``
+advances the counts by the periods since the previous step, so after a stall the profile
+plays the sample for the time it is now (the missed samples are lost: the valve held the
+last one, and the recording's times show the gap to the fit), and a rest or coast is as long
+in time as asked.  The velocity divides by the periods its window really spans.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ class OpenLoopTest:
     __slots__ = ("profile", "n_profile", "start_m", "dt_s", "stop_lo_m", "stop_hi_m",
                  "return_gain", "return_u_max_v", "settle_tol_m", "settle_cycles",
                  "rest_cycles", "coast_cycles", "timeout_cycles", "lookahead_s", "window",
-                 "ring", "ring_i", "phase", "k", "phase_k", "settled", "s",
+                 "ring", "ring_k", "ring_i", "phase", "k", "phase_k", "settled", "s",
                  "velocity_est_mps", "rho_hat", "supervisor", "stop_index", "excite_index",
                  "_filled", "reference_rate_mps", "u_applied_v")
 
@@ -59,6 +65,7 @@ class OpenLoopTest:
         self.lookahead_s = float(lookahead_s)
         self.window = max(2, round(velocity_window_s / dt_s))
         self.ring = [0.0] * self.window
+        self.ring_k = [0] * self.window  # the period (self.k) of each ring entry
         self.supervisor: Any = None
         self.reference_rate_mps = 0.0  # set by the loop every cycle (unused: open loop)
         self.u_applied_v = 0.0  # set by the loop after the write (unused)
@@ -70,8 +77,8 @@ class OpenLoopTest:
 
     def reset(self) -> None:
         self.phase = RETURN
-        self.k = 0  # cycles since reset
-        self.phase_k = 0  # cycles in the current phase
+        self.k = 0  # sample periods since reset (a skipped one counts)
+        self.phase_k = 0  # periods in the current phase
         self.settled = 0
         self.ring_i = 0
         self._filled = 0
@@ -79,7 +86,7 @@ class OpenLoopTest:
         self.velocity_est_mps = nan
         self.rho_hat = nan
         self.stop_index = -1  # profile index at which the stop rule fired
-        self.excite_index = -1  # cycle (since reset) of the first excitation sample
+        self.excite_index = -1  # period (since reset) of the first excitation sample
 
     def _enter(self, phase: int) -> None:
         self.phase = phase
@@ -88,25 +95,28 @@ class OpenLoopTest:
         if (phase == DONE or phase == FAILED) and self.supervisor is not None:
             self.supervisor.request_stop()
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
+             periods: int = 1) -> float:
+        self.k += periods
         # Velocity over the last `window` samples (a ring of plain floats, no allocation).
-        ring, i, w = self.ring, self.ring_i, self.window
+        ring, ring_k, i, w = self.ring, self.ring_k, self.ring_i, self.window
         oldest = ring[i]
+        oldest_k = ring_k[i]
         ring[i] = position_m
+        ring_k[i] = self.k
         self.ring_i = i + 1 if i + 1 < w else 0
         if self._filled < w:
             self._filled += 1
             v = 0.0
-        else:
-            v = (position_m - oldest) / (w * self.dt_s)  # ring[i] held the sample w cycles ago
+        else:  # ring[i] held the sample w steps ago, self.k - oldest_k periods ago
+            v = (position_m - oldest) / ((self.k - oldest_k) * self.dt_s)
         self.velocity_est_mps = v
-        self.k += 1
         phase = self.phase
-        self.phase_k += 1
+        self.phase_k += periods
         if phase == RETURN:
             e = self.start_m - position_m
             if -self.settle_tol_m < e < self.settle_tol_m:
-                self.settled += 1
+                self.settled += periods
                 if self.settled >= self.settle_cycles:
                     self._enter(REST)
                     return 0.0

@@ -7,6 +7,15 @@
 - Conditioned anti-windup (clamping): the integral is not updated when the unlimited command
   is beyond +-u_max and the update would push it further out.
 - Output limited to +-u_max.
+- Elapsed time: ``step(..., periods)`` is told the sample periods since the previous step.
+  Each step integrates the period after it (the command it returns is held over that period);
+  told p > 1, a step first adds the gap's other p - 1 periods. The integral: explicit Euler
+  with the last error held, (p - 1) times the last increment (0 if the anti-windup froze it),
+  as the STA's integrator does. The filter: its own recursion over the p - 1 missing samples
+  taken on the line from the last sample to this one (as the differentiator bridges a gap),
+  in closed form: with d = (x - x_last) / p the error x_f - x settles geometrically to -d / a,
+  so x_f = x - d / a + (1 - a)^(p - 1) (x_f - x_last - d + d / a), stable for any p, and the
+  derivative after the gap is the gap's slope, not a kick of the whole displacement.
 
 Default gains (``KP_DEFAULT`` ...) were tuned on the plant (ehss_rt.plant full model,
 amplifier front end) for the paper's 0.1 m step with the 0.1 sin(4 pi t) V input disturbance:
@@ -41,7 +50,9 @@ class Pid:
         "_a",
         "_inv_tf",
         "integral",
+        "di",
         "x_f",
+        "x_last",
         "_started",
         "s",
         "velocity_est_mps",
@@ -83,7 +94,9 @@ class Pid:
 
     def reset(self) -> None:
         self.integral = 0.0
+        self.di = 0.0  # the last step's integral increment (held over a gap)
         self.x_f = 0.0
+        self.x_last = 0.0
         self._started = False
         self.s = 0.0
         self.velocity_est_mps = nan
@@ -113,11 +126,19 @@ class Pid:
             self._a = 1.0 - exp(-self.dt_s / self.tf_s)
             self._inv_tf = 1.0 / self.tf_s
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
+             periods: int = 1) -> float:
         # PID baseline (no equation in the paper)
         if not self._started:
             self.x_f = position_m
             self._started = True
+        elif periods > 1:  # the gap's other periods, the last sample held (module docstring)
+            self.integral += (periods - 1) * self.di
+            d = (position_m - self.x_last) / periods
+            lag = d / self._a  # the filter's steady lag behind a ramp of d per period
+            self.x_f = (position_m - lag
+                        + (1.0 - self._a) ** (periods - 1) * (self.x_f - self.x_last - d + lag))
+        self.x_last = position_m
         e = reference_m - position_m
         self.s = -e  # same sign convention as the sliding variables: x - x_ref
         xdot = (position_m - self.x_f) * self._inv_tf
@@ -126,8 +147,10 @@ class Pid:
         u = self.kp * e + self.ki * self.integral - self.kd * xdot
         u_max = self.u_max_v
         di = e * self.dt_s
-        if not ((u > u_max and di > 0.0) or (u < -u_max and di < 0.0)):
-            self.integral += di
+        if (u > u_max and di > 0.0) or (u < -u_max and di < 0.0):
+            di = 0.0
+        self.integral += di
+        self.di = di
         if u > u_max:
             return u_max
         if u < -u_max:

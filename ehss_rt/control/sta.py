@@ -38,6 +38,17 @@ O(h k1^2).
 Anti-windup (conditioned integration): when the output (STA plus any offset added by the
 caller, e.g. the disturbance compensation of STA+DO) is beyond +-u_max and the integrator
 update would push it further into saturation, the update of v is skipped.
+
+Elapsed time: ``periods`` is the number of sample periods since the previous step (1 when the
+loop skipped none; the loop passes missed + 1 after a stall).  The increment dv a step takes
+is v's change over the *next* period, dv = -h k2 sigma with |sigma| <= 1 in both forms (the
+implicit inner branch's dv = -(s_k + h v_k) / h is bounded by h k2 by its own condition), and
+the valve held that step's command through the gap.  A step told p > 1 first adds the
+(p - 1) periods that step did not integrate, (p - 1) dv: explicit Euler of v' = -k2 sgn(s)
+over the elapsed time with the sign of the last sample held.  That is exact for the held sign
+and needs no substeps or cap: v' is bounded by k2, so the catch-up moves v by at most
+(p - 1) h k2 (0.01 V per second of stall at the simulation gains); it is wrong only by the
+part of the gap after s changed sign, which no sample showed.
 """
 
 from __future__ import annotations
@@ -67,6 +78,7 @@ class SuperTwisting:
         "_hk1",
         "s",
         "v",
+        "dv",
         "u_unlimited_v",
         "saturated",
         "velocity_est_mps",
@@ -112,6 +124,7 @@ class SuperTwisting:
     def reset(self) -> None:
         self.s = 0.0
         self.v = 0.0
+        self.dv = 0.0  # v's increment for the period after the last step (held over a gap)
         self.u_unlimited_v = 0.0
         self.saturated = False
 
@@ -126,14 +139,18 @@ class SuperTwisting:
         self._h2k2 = self.dt_s * self.dt_s * k2
         self._hk1 = self.dt_s * k1
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
+             periods: int = 1) -> float:
         # Eq. 34 (s = x5 - x5d) and Eq. 38
-        return self.update(position_m - reference_m, 0.0)
+        return self.update(position_m - reference_m, 0.0, periods)
 
-    def update(self, s: float, offset_v: float = 0.0) -> float:
-        """One sample of Eq. 38 on sliding variable ``s``; returns the limited command."""
+    def update(self, s: float, offset_v: float = 0.0, periods: int = 1) -> float:
+        """One sample of Eq. 38 on sliding variable ``s``, ``periods`` sample periods after the
+        previous one; returns the limited command."""
         h = self.dt_s
         v = self.v
+        if periods > 1:  # the gap's periods the last step did not integrate (module docstring)
+            v += (periods - 1) * self.dv
         self.s = s
         if self._implicit:
             w = s + h * v
@@ -171,6 +188,7 @@ class SuperTwisting:
                 u -= dv  # u was computed with v+; keep it consistent with the frozen v
             dv = 0.0
         self.v = v + dv
+        self.dv = dv
         self.u_unlimited_v = u
         if u > u_max:
             self.saturated = True

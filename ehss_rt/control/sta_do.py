@@ -52,13 +52,24 @@ Defaults, from the plant (ehss_rt.plant full model, amplifier front end, i_fs = 
   10 rad/s) for 13x the command's total variation.
 
 Anti-windup: the STA integrator is frozen on the *total* command (STA + compensation).
+
+Elapsed time: ``step(..., periods)`` is told the sample periods since the previous step. The
+STA integrates the gap with its last rate held (sta.py). The estimators run through it as the
+differentiator does on its own (differentiator.py): each of the gap's p - 1 missing samples,
+the position interpolated on the line from the last sample to this one, goes through the
+differentiator and the observer's filter, with the known input u_(k-1) the command the valve
+held through the gap; so after a gap rho_f is what it would have been had the samples been
+on that line, not the filter's response to this sample held over the whole gap (which, on
+the step response, moved the command 0.02 V off after a 0.1 s stall).  Beyond the
+differentiator's ``MAX_SUBSTEPS`` it restarts on the gap's slope and the filter takes this
+sample over the gap, the exact ZOH a_p = 1 - exp(-w_q p dt) (stable for any p).
 """
 
 from __future__ import annotations
 
 from math import exp, isfinite, nan
 
-from ehss_rt.control.differentiator import LevantDifferentiator, differentiator_for
+from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator, differentiator_for
 from ehss_rt.control.sta import SuperTwisting
 
 FORMS = ("practical", "paper")
@@ -77,6 +88,7 @@ class StaDo:
         "w_q_rad_s",
         "_paper",
         "_a",
+        "_decay",
         "_inv_b0",
         "sta",
         "diff",
@@ -115,7 +127,8 @@ class StaDo:
         self._paper = form == "paper"
         self.b0 = float(b0)
         self.w_q_rad_s = float(w_q_rad_s)
-        self._a = 1.0 - exp(-self.w_q_rad_s * self.dt_s)
+        self._decay = exp(-self.w_q_rad_s * self.dt_s)
+        self._a = 1.0 - self._decay
         self._inv_b0 = 1.0 / self.b0
         self.reference_rate_mps = 0.0  # set by the loop (unused: s = e, Eq. 34)
         self.reset()
@@ -146,10 +159,17 @@ class StaDo:
             self._inv_b0 = 1.0 / self.b0
         if w_q_rad_s is not None:
             self.w_q_rad_s = float(w_q_rad_s)
-            self._a = 1.0 - exp(-self.w_q_rad_s * self.dt_s)
+            self._decay = exp(-self.w_q_rad_s * self.dt_s)
+            self._a = 1.0 - self._decay
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan) -> float:
-        xdot = self.diff.step(position_m)  # Eq. 40
+    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
+             periods: int = 1) -> float:
+        gap = periods  # the periods the differentiator and the filter still have to bridge
+        if (periods > 1 and not self._paper and self.diff.started
+                and periods - 1 <= MAX_SUBSTEPS):
+            self._bridge(position_m, periods)
+            gap = 1
+        xdot = self.diff.step(position_m, gap)  # Eq. 40
         self.velocity_est_mps = xdot
         s = position_m - reference_m  # Eq. 34
         self.s = s
@@ -161,9 +181,26 @@ class StaDo:
         else:
             rho = xdot - self.b0 * self.u_applied_v  # Eq. 41 with nominal input gain b0
             self.rho_raw = rho
-            rho_f = self.rho_hat + self._a * (rho - self.rho_hat)
+            a = self._a if gap == 1 else 1.0 - self._decay ** gap  # ZOH over a long gap
+            rho_f = self.rho_hat + a * (rho - self.rho_hat)
             self.rho_hat = rho_f
             offset = -rho_f * self._inv_b0  # Eq. 42 with b0
-        u = self.sta.update(s, offset)
+        u = self.sta.update(s, offset, periods)
         self.u_applied_v = u  # until the loop reports what the valve got
         return u
+
+    def _bridge(self, position_m: float, periods: int) -> None:
+        """The gap's missing samples through the differentiator and the filter (Eq. 40, 41;
+        the module docstring): positions on the line to ``position_m``, the valve's held
+        command as the known input."""
+        diff = self.diff
+        f_last = diff.f
+        df = (position_m - f_last) / periods
+        b0_u = self.b0 * self.u_applied_v
+        a = self._a
+        rho_f = self.rho_hat
+        j = 1
+        while j < periods:
+            rho_f += a * (diff.step(f_last + j * df) - b0_u - rho_f)
+            j += 1
+        self.rho_hat = rho_f

@@ -184,6 +184,7 @@ class Loop:
             deadline = start + k * period
             woke = clock.wait_until(deadline)
             wake_us = (woke - deadline) * 1e-3  # against the deadline it woke for: the truth
+            periods = 1  # since the previous cycle: the law integrates over all of them
             if woke - deadline >= period:  # woken after the next deadline: skip, stay on grid
                 missed = (woke - deadline) // period
                 if k + missed >= n_cycles:
@@ -193,6 +194,7 @@ class Loop:
                 timing.skip(missed)
                 k += missed
                 deadline += missed * period
+                periods = missed + 1
             t0 = perf()
             t_s = k * dt
             if request[0] != request_seen or sup.state != state_seen:  # cycle boundary
@@ -202,7 +204,7 @@ class Loop:
             ref_m = ref.at(t_s - self.t_enable_s)  # control
             if sup.live:
                 ctrl.reference_rate_mps = ref.rate_mps
-                u_cmd = ctrl.step(ref_m, sample.position_m, sample.velocity_mps)
+                u_cmd = ctrl.step(ref_m, sample.position_m, sample.velocity_mps, periods)
             else:
                 u_cmd = 0.0
             t2 = perf()
