@@ -16,6 +16,7 @@ from ehss_rt.drivers.base import PositionSample
 from ehss_rt.drivers.sim import SimPlant
 
 from ehss_rt.config import load_config
+from ehss_rt.control import SuperTwisting
 from ehss_rt.core.loop import COLUMNS
 from ehss_rt.core.recorder import read_header, read_recording
 from ehss_rt.core.safety import DONE, RUNNING, TRIPPED
@@ -285,6 +286,32 @@ def test_a_late_wake_up_skips_and_stays_on_the_grid(tmp_path: Path):
     after = cols["cycle"] > 200
     assert cols["cycle"][after][0] >= 203
     assert result.stats.cycles + result.stats.skipped == result.periods_elapsed == 500
+
+
+def test_the_law_is_told_the_periods_a_stall_skipped(tmp_path: Path):
+    """The STA's integrator grows by h k2 per period while s < 0 (Eq. 38): after the run it
+    must hold every period since the enable cycle, the skipped ones too, not one per step."""
+    cfg = load_config(None, ["loop.clock=real", "loop.duration_s=0.5", "loop.priority=0",
+                             "loop.overrun_max_consecutive=1000000",
+                             "loop.overrun_max_total=1000000"])
+
+    def stall(k: int) -> None:
+        if k == 200:
+            end = time.perf_counter() + 0.0055  # the next wake-up comes 4.5 periods late
+            while time.perf_counter() < end:
+                pass
+
+    law = SuperTwisting(4.7, 0.01, 1e-3)
+    result = run(cfg, record_path=tmp_path / "r.ehrec", work_injector=stall, controller=law)
+    header, data = read_recording(tmp_path / "r.ehrec")
+    cols = {n: data[:, i] for i, n in enumerate(header["columns"])}
+    running = np.flatnonzero(cols["state"] == RUNNING)
+    enable, last = int(cols["cycle"][running[0]]), int(cols["cycle"][-1])
+    stepped = cols["cycle"][running[1:]]  # the law is reset at the end of the enable cycle
+    assert result.trip is None and last - enable - len(stepped) >= 4  # the stall's skips
+    assert np.all(cols["s"][running[1:]] < 0.0)  # one sign: h k2 every period
+    # 500 additions of h k2 (or fewer, and products): rounding well under 1e-12 relative
+    assert law.v == pytest.approx(1e-3 * 0.01 * (last - enable), rel=1e-12)
 
 
 # -- a driver with a bug: the loop trips on it, never a traceback exit 1 ---------------------
