@@ -47,9 +47,11 @@ chatter out.  Instead the gap is substepped in whole periods at the law's own h 
 step as every other sample, so the same stability and accuracy), fed the measurement
 interpolated linearly from the last sample to this one: the one assumption a gap allows, and
 the one that makes the estimate after it the slope over the gap, within L p h / 2 of the
-true derivative.  At most ``MAX_SUBSTEPS`` periods are substepped (each costs about a
-microsecond, and a gap that long is already a stall of its own); a longer gap restarts the
-differentiator on the gap's slope: u = v = (f - f_last) / (p h), z = f + h u.
+true derivative (|f''| <= L).  At most ``MAX_SUBSTEPS`` periods are substepped: each costs
+about 0.35 us (tools/bench_control.py: STA+DO told 101 periods, 34 us; told one, 1 us), so
+the cap keeps the cycle after a stall within ~70 us of extra work; a gap that long is a
+stall of its own.
+A longer gap restarts the differentiator on the gap's slope: u = v = (f - f_last) / (p h).
 """
 
 from __future__ import annotations
@@ -177,7 +179,8 @@ class LevantDifferentiator:
         f_last = self.f
         if periods - 1 > MAX_SUBSTEPS:
             slope = (f - f_last) / (periods * self.dt_s)
-            self.z = f + self.dt_s * slope
+            # z as a step leaves it: Euler's predicts the next sample, the implicit one's is f
+            self.z = f if self._implicit else f + self.dt_s * slope
             self.v = slope
             self.u = slope
             self.f = f

@@ -266,7 +266,7 @@ def predict(schedule: Schedule, test: TestSpec, params: PlantParams, dt_s: float
     k_excite = None
     limit = law.max_cycles()
     for k in range(limit):
-        u = law.step(0.0, p.position_m)
+        u = law.step(0.0, p.position_m, periods=1)  # a simulation: no period skipped
         if k_excite is None and law.excite_index >= 0:
             k_excite = k
         p.step(u, dt_s)

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehss_rt.control.differentiator import LevantDifferentiator
+from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
 
 STEPS = (1e-2, 3e-3, 1e-3)
 L_SIN = 1.0  # |d^2/dt^2 sin t| <= 1
@@ -119,3 +119,56 @@ def test_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
     args.update(kwargs)
     with pytest.raises(ValueError):
         LevantDifferentiator(**args)  # type: ignore[arg-type]
+
+
+# -- a gap: step(f, periods) after skipped periods ------------------------------------------
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_on_a_ramp_loses_nothing(disc: str) -> None:
+    """On a ramp the gap's missing samples are on the line between the samples around it, so
+    the differentiator told the gap ends where the one that saw every sample does."""
+    h, slope = 1e-3, 0.02
+    every, gap = (LevantDifferentiator(1.0, h, discretization=disc) for _ in range(2))
+    for k in range(300):
+        every.step(0.05 + slope * k * h)
+        if k < 150 or k == 299:
+            gap.step(0.05 + slope * k * h, 299 - 149 if k == 299 else 1)
+    assert gap.u == pytest.approx(every.u, rel=1e-9)
+    assert (gap.z, gap.v) == pytest.approx((every.z, every.v), rel=1e-9)
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_keeps_the_estimate_within_the_gaps_slope(disc: str) -> None:
+    """sin t, a 0.15 s gap: after it the estimate is the slope over the gap, within
+    L T / 2 = 0.075 of cos t (mean value theorem, |sin''| <= 1), plus the 5e-3 the
+    differentiator has without a gap (test_noise_free_error_is_first_order_in_h).  Told
+    one period, it takes the gap's travel for one period's (0.2 off here)."""
+    h, periods = 1e-3, 150
+    d = LevantDifferentiator(L_SIN, h, discretization=disc)
+    for k in range(5000):
+        d.step(sin(k * h))
+    t = (5000 - 1 + periods) * h
+    assert abs(d.step(sin(t), periods) - cos(t)) <= 0.075 + 5e-3
+    old = LevantDifferentiator(L_SIN, h, discretization=disc)
+    for k in range(5000):
+        old.step(sin(k * h))
+    assert abs(old.step(sin(t)) - cos(t)) > 0.1
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_beyond_the_substeps_restarts_on_its_slope(disc: str) -> None:
+    h, slope = 1e-3, -0.03
+    d = LevantDifferentiator(1.0, h, discretization=disc)
+    d.step(0.1)
+    d.step(0.1 + 0.5 * slope * h)  # an estimate far from the slope before the gap
+    periods = MAX_SUBSTEPS + 2  # one more period than the substeps cover
+    f = 0.1 + 0.5 * slope * h + slope * periods * h
+    assert d.step(f, periods) == pytest.approx(slope, rel=1e-9)
+    assert d.v == pytest.approx(slope, rel=1e-9)
+    # and the ramp goes on from there without a transient
+    assert d.step(f + slope * h) == pytest.approx(slope, rel=1e-6)
+
+
+def test_a_gap_right_after_reset_is_a_first_sample() -> None:
+    d = LevantDifferentiator(1.0, 1e-3)
+    assert d.step(0.05, 40) == 0.0 and d.z == 0.05

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from math import exp
 
 import pytest
@@ -66,3 +67,33 @@ def test_rejects_bad_parameters() -> None:
         Pid(kp=-1.0)
     with pytest.raises(ValueError):
         Pid(tf_s=0.0)
+
+
+# -- a gap: step(..., periods) after skipped periods ---------------------------------------
+
+def test_a_gap_integrates_every_period_that_passed() -> None:
+    dt = 1e-3
+    c = Pid(kp=1.0, ki=1.0, kd=0.0, dt_s=dt)
+    c.step(0.1, 0.04)
+    c.step(0.1, 0.04, math.nan, 25)  # e = 0.06 m all along
+    assert c.integral == pytest.approx(0.06 * dt * 26, rel=1e-12)
+
+
+def test_a_gap_in_saturation_does_not_wind_up() -> None:
+    c = Pid(kp=1e3, ki=1.0, kd=0.0, dt_s=1e-3, u_max_v=5.0)
+    assert c.step(0.1, 0.0) == 5.0 and c.integral == 0.0
+    assert c.step(0.1, 0.0, math.nan, 300) == 5.0 and c.integral == 0.0
+
+
+def test_a_gap_on_a_ramp_leaves_the_filtered_derivative_as_every_sample_would() -> None:
+    """The filter bridges the gap on the line between its samples: on a ramp those are the
+    samples it missed, so it ends where the filter that saw them does (a held sample would
+    instead read the whole gap's travel as one period's: a kick of ~p times the slope)."""
+    dt = 1e-3
+    every, gap = Pid(0.0, 0.0, 1.0, 0.02, dt), Pid(0.0, 0.0, 1.0, 0.02, dt)
+    for k in range(200):
+        every.step(0.0, 0.05 + 0.1 * k * dt)
+        if k < 100 or k == 199:
+            gap.step(0.0, 0.05 + 0.1 * k * dt, math.nan, 100 if k == 199 else 1)
+    assert gap.velocity_est_mps == pytest.approx(every.velocity_est_mps, rel=1e-9)
+    assert gap.x_f == pytest.approx(every.x_f, rel=1e-12)

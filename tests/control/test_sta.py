@@ -176,3 +176,40 @@ def test_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
     args.update(kwargs)
     with pytest.raises(ValueError):
         SuperTwisting(**args)  # type: ignore[arg-type]
+
+
+# -- a gap: update(s, offset, periods) after skipped periods --------------------------------
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_integrates_the_held_rate(disc: str) -> None:
+    """v' = -k2 sgn(s) (Eq. 38): with s < 0 all along (far outside the implicit form's
+    boundary layer), v grows by h k2 for every period that passed, skipped ones too."""
+    h, k2 = 1e-3, 0.01
+    c = SuperTwisting(4.7, k2, h, discretization=disc)
+    c.update(-0.05)
+    c.update(-0.05, 0.0, 40)
+    assert c.v == pytest.approx(41 * h * k2, rel=1e-12)
+    c.update(0.05, 0.0, 11)  # the sign changed in the gap: held until this sample showed it
+    assert c.v == pytest.approx(51 * h * k2 - h * k2, rel=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_in_the_boundary_layer_moves_v_by_at_most_h_k2_per_period(disc: str) -> None:
+    h, k2 = 1e-3, 0.5
+    c = SuperTwisting(4.7, k2, h, discretization=disc)
+    c.v = 0.2
+    c.update(1e-9)  # implicit: the inner branch, v+ = -s / h
+    dv = c.v - 0.2
+    v = c.v
+    c.update(1e-9, 0.0, 30)
+    assert abs(dv) <= h * k2 * (1.0 + 1e-12)
+    assert abs(c.v - v) <= 30 * h * k2 * (1.0 + 1e-12)
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_a_gap_in_saturation_does_not_wind_up(disc: str) -> None:
+    """Saturated high with the integrator pushing further: frozen, over the gap too."""
+    c = SuperTwisting(4.7, 0.01, 1e-3, u_max_v=10.0, discretization=disc)
+    assert c.update(-0.05, 20.0) == 10.0 and c.v == 0.0
+    assert c.update(-0.05, 20.0, 500) == 10.0 and c.v == 0.0
+    assert c.update(-0.05, -20.0, 1) == -10.0 and c.v > 0.0  # low: integrates back up

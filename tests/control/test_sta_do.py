@@ -7,7 +7,7 @@ from math import exp, isfinite, sin
 import numpy as np
 import pytest
 
-from ehss_rt.control.differentiator import LevantDifferentiator
+from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
 from ehss_rt.control.sta import SuperTwisting
 from ehss_rt.control.sta_do import B0_DEFAULT, W_Q_DEFAULT_RAD_S, StaDo
 
@@ -112,3 +112,40 @@ def test_known_input_is_the_reported_applied_command(form: str) -> None:
     gain = 1.0 if form == "paper" else b0
     pos = 0.05 if form == "paper" else 0.0
     assert c.rho_raw == pytest.approx(c.velocity_est_mps - pos - gain * 0.25, rel=1e-12)
+
+
+# -- a gap: step(..., periods) after skipped periods ---------------------------------------
+
+def test_a_gap_on_a_ramp_with_the_command_held_is_as_if_every_sample_came() -> None:
+    """The valve held its command through the gap and the load moved on a line: the law told
+    the gap ends where the law that saw every sample (with that command held) does."""
+    h = 1e-3
+    every, gap = StaDo(4.7, 0.01, h), StaDo(4.7, 0.01, h)
+    for k in range(400):
+        x = 0.05 + 0.01 * k * h
+        u = every.step(0.15, x)
+        if k < 250 or k == 399:
+            u_gap = gap.step(0.15, x, 0.0, 399 - 249 if k == 399 else 1)
+            gap.u_applied_v = u_gap
+        if k < 250:
+            every.u_applied_v = u
+        else:
+            every.u_applied_v = gap.u_applied_v  # the valve holds the stalled law's command
+    assert u_gap == pytest.approx(u, rel=1e-9)
+    assert gap.rho_hat == pytest.approx(every.rho_hat, rel=1e-9)
+    assert gap.sta.v == pytest.approx(every.sta.v, rel=1e-12)
+
+
+def test_a_gap_beyond_the_substeps_filters_this_sample_over_it() -> None:
+    """Past the differentiator's MAX_SUBSTEPS the filter takes this sample's estimate over
+    the whole gap: the exact ZOH, a_p = 1 - exp(-w_q p dt)."""
+    h, w_q, b0, periods = 1e-3, 2.0, 0.01, MAX_SUBSTEPS + 50
+    c = StaDo(4.7, 0.01, h, b0=b0, w_q_rad_s=w_q)
+    c.step(0.15, 0.05)
+    c.u_applied_v = 1.0
+    rho_before = c.rho_hat
+    c.step(0.15, 0.05 + 0.01 * periods * h, 0.0, periods)
+    assert c.velocity_est_mps == pytest.approx(0.01, rel=1e-9)  # the gap's slope
+    raw = 0.01 - b0 * 1.0
+    assert c.rho_hat == pytest.approx(rho_before + (1.0 - exp(-w_q * periods * h))
+                                      * (raw - rho_before), rel=1e-9)
