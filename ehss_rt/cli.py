@@ -132,6 +132,16 @@ def build_parser() -> argparse.ArgumentParser:
             sw.add_argument("--popsize", type=int, metavar="N", help="population factor")
             sw.add_argument("--holdout", type=int, metavar="N",
                             help="held-out points for the before/after report")
+    cmp_ = sub.add_parser("compare", help="the paper's metrics of recordings side by side; "
+                                          "--paper table2: the paper's Table 2 on the bench")
+    cmp_.add_argument("recordings", nargs="*", metavar="REC")
+    cmp_.add_argument("--paper", choices=("table2",),
+                      help="run the paper's scenario with STA and STA+DO beside its table")
+    cmp_.add_argument("--config", help="--paper: the run config (default: bench-sim.toml)")
+    cmp_.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                      help="--paper: override a config value (repeatable)")
+    cmp_.add_argument("--plot", metavar="PNG", help="overlay of position, error and command")
+    cmp_.add_argument("--json", action="store_true")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
     flt.add_argument("--paths", default="sim,modbus-tcp,modbus-rtu,serial,can",
@@ -399,6 +409,36 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from ehss_rt import compare
+
+    if args.paper:
+        if args.recordings or args.plot:
+            raise ConfigError("compare --paper runs its own two runs: give no recordings or "
+                              "--plot")
+        _quiet_log()
+        out = compare.paper_table2(args.config, args.set)
+        text = compare.format_table2
+    else:
+        if not args.recordings:
+            raise ConfigError("compare: give one or more recordings, or --paper table2")
+        if args.config or args.set:
+            raise ConfigError("compare: --config and --set go with --paper")
+        for rec in args.recordings:
+            if not Path(rec).is_file():
+                raise ConfigError(f"recording not found: {rec}")
+        try:
+            out = compare.compare(args.recordings, args.plot)
+        except ValueError as exc:  # not a recording, or one without a live cycle
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        text = compare.format_compare
+    if args.json:
+        _print_json(out)
+    else:
+        print(text(out))
+    return 0
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
     import os
 
@@ -446,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sweep(args)
         if args.command == "tune":
             return cmd_tune(args)
+        if args.command == "compare":
+            return cmd_compare(args)
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG

@@ -22,13 +22,18 @@ def control_metrics(path: str | Path) -> dict[str, Any]:
     return metrics_from_columns(_columns(header, data), float(header.get("rate_hz", 1000.0)))
 
 
+def live_mask(cols: dict[str, np.ndarray]) -> np.ndarray:
+    """The cycles the valve was live: it took commands. The enable cycle itself still has no
+    reference."""
+    return ((cols["state"] == RUNNING) | (cols["state"] == STOPPING)) & np.isfinite(
+        cols["reference_m"])
+
+
 def metrics_from_columns(cols: dict[str, np.ndarray], rate_hz: float) -> dict[str, Any]:
     """control_metrics() on the columns themselves (a recording, or a run kept in memory)."""
     from ehss_rt.metrics import compute_metrics
 
-    # Live: the valve took commands. The enable cycle itself still has no reference.
-    live = ((cols["state"] == RUNNING) | (cols["state"] == STOPPING)) & np.isfinite(
-        cols["reference_m"])
+    live = live_mask(cols)
     out: dict[str, Any] = {"cycles_live": int(live.sum())}
     if live.sum() < 2:
         return out
