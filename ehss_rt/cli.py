@@ -142,6 +142,15 @@ def build_parser() -> argparse.ArgumentParser:
                       help="--paper: override a config value (repeatable)")
     cmp_.add_argument("--plot", metavar="PNG", help="overlay of position, error and command")
     cmp_.add_argument("--json", action="store_true")
+    doc = sub.add_parser("doctor", help="check the rig PC and the configured I/O before "
+                                        "anything moves (reads only)")
+    doc.add_argument("config", nargs="?", help="run config (default: bench-sim.toml)")
+    doc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    doc.add_argument("--root", default="/", metavar="DIR",
+                     help="read the kernel's files under DIR (a captured tree)")
+    doc.add_argument("--latency-s", type=float, default=2.0, metavar="S",
+                     help="length of the latency test (0 = skip)")
+    doc.add_argument("--json", action="store_true")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
     flt.add_argument("--paths", default="sim,modbus-tcp,modbus-rtu,serial,can",
@@ -439,6 +448,22 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from ehss_rt.doctor import Host, doctor, format_doctor
+
+    cfg = load_config(args.config, args.set)
+    if not Path(args.root).is_dir():
+        raise ConfigError(f"--root: no such directory: {args.root}")
+    # A HIL config's endpoints exist once its plant server runs: check them against it.
+    with _hil_server(cfg) as cfg_live:
+        out = doctor(cfg_live, Host(args.root), latency_s=args.latency_s)
+    if args.json:
+        _print_json(out)
+    else:
+        print(format_doctor(out))
+    return 0 if out["ok"] else 1
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
     import os
 
@@ -488,6 +513,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_tune(args)
         if args.command == "compare":
             return cmd_compare(args)
+        if args.command == "doctor":
+            return cmd_doctor(args)
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
