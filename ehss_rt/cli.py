@@ -62,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--plot", metavar="PNG")
     rep.add_argument("--csv", metavar="PATH")
     rep.add_argument("--mat", metavar="PATH")
+    rep.add_argument("--mf4", metavar="PATH", help="ASAM MDF 4 (needs the mdf extra)")
     rep.add_argument("--json", action="store_true")
     lat = sub.add_parser("latency", help="the loop's timing alone (like latency-test)")
     lat.add_argument("--rate", type=float, default=1000.0, metavar="HZ")
@@ -260,6 +261,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     path = Path(args.recording)
     if not path.is_file():
         raise ConfigError(f"recording not found: {path}")
+    if args.mf4:  # before any other output: without asammdf, one line and nothing else
+        from ehss_rt.mf4 import MdfUnavailable, require
+
+        try:
+            require()
+        except MdfUnavailable as exc:
+            raise ConfigError(str(exc)) from None
     out: dict[str, Any] = control_metrics(path)
     out["events"] = read_events(path)
     if args.plot:
@@ -268,6 +276,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         out["csv"] = export_csv(path, args.csv)
     if args.mat:
         out["mat"] = export_mat(path, args.mat)
+    if args.mf4:
+        from ehss_rt.mf4 import export_mf4
+
+        out["mf4"] = export_mf4(path, args.mf4)
     if args.json:
         _print_json(out)
     else:
