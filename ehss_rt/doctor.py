@@ -19,6 +19,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ehss_rt.core.rt import VERSION_PATH, preemption_model
+
 OK, WARN, FAIL, NA = "OK", "WARN", "FAIL", "N/A"
 
 # The one udev rule for FTDI USB-serial adapters: the latency timer at 1 ms (the default,
@@ -87,24 +89,12 @@ def cpu_list(text: str | None) -> set[int]:
     return cpus
 
 
-def preemption_model(host: Host) -> str:
-    """PREEMPT_RT, PREEMPT_DYNAMIC, PREEMPT or none, from /sys/kernel/realtime and the
-    kernel's version string."""
-    version = host.read("/proc/version") or ""
-    if host.read("/sys/kernel/realtime") == "1" or "PREEMPT_RT" in version:
-        return "PREEMPT_RT"
-    for model in ("PREEMPT_DYNAMIC", "PREEMPT"):
-        if re.search(rf"\b{model}\b", version):
-            return model
-    return "none (voluntary)" if version else "unknown"
-
-
 # -- the machine --------------------------------------------------------------------------
 
 def kernel_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
     rows = []
-    model = preemption_model(host)
-    release = (host.read("/proc/version") or "").split(" ")[2:3]
+    model = preemption_model(host.read)
+    release = (host.read(VERSION_PATH) or "").split(" ")[2:3]
     rows.append(Check(
         "kernel preemption", f"{model} ({release[0] if release else 'no /proc/version'})",
         OK if model == "PREEMPT_RT" else WARN,

@@ -119,7 +119,7 @@ def test_latency_reports_percentiles_and_missed_cycles(cli):
     # above the maximum.
     assert w["p50"] <= w["p99"] <= w["p999"] <= w["max"]
     assert set(out["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc",
-                                     "cpu_dma_latency"}
+                                     "cpu_dma_latency", "kernel_preemption"}
     assert "available" in out["cyclictest"]
 
 

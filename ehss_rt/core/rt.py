@@ -13,8 +13,10 @@ import ctypes.util
 import errno
 import gc
 import os
+import re
 import struct
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -27,6 +29,30 @@ MCL_FUTURE = 2
 # (no exit latency on a wake-up) for as long as the file stays open; closing it releases the
 # request. cyclictest and LinuxCNC's latency test do the same.
 CPU_DMA_LATENCY_PATH = "/dev/cpu_dma_latency"
+
+REALTIME_PATH = "/sys/kernel/realtime"  # "1" on a PREEMPT_RT kernel
+VERSION_PATH = "/proc/version"  # "... SMP PREEMPT_DYNAMIC ..." names the preemption model
+
+
+def _read_text(path: str) -> str | None:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.read().strip()
+    except OSError:
+        return None
+
+
+def preemption_model(read: Callable[[str], str | None] = _read_text) -> str:
+    """The kernel's preemption model: PREEMPT_RT, PREEMPT_DYNAMIC, PREEMPT, "none
+    (voluntary)", or "unknown"; ``read(path)`` gives a kernel file's text (None: absent)."""
+    version = read(VERSION_PATH) or ""
+    if read(REALTIME_PATH) == "1" or "PREEMPT_RT" in version:
+        return "PREEMPT_RT"
+    for model in ("PREEMPT_DYNAMIC", "PREEMPT"):
+        if re.search(rf"\b{model}\b", version):
+            return model
+    return "none (voluntary)" if version else "unknown"
+
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 
@@ -54,6 +80,8 @@ class RtStatus:
 def setup(priority: int, cpu: int, lock_memory: bool, gc_freeze: bool,
           dma_latency: bool = False) -> RtStatus:
     status = RtStatus()
+    # Not a step: what the kernel offers, in every run's header beside what was obtained.
+    status.steps["kernel_preemption"] = preemption_model()
     if dma_latency:
         try:
             fd = os.open(CPU_DMA_LATENCY_PATH, os.O_WRONLY | os.O_CLOEXEC)

@@ -61,7 +61,7 @@ def test_recording_header_holds_config_versions_and_rt_status(tmp_path: Path):
     assert header["config"]["controller"]["kind"] == "sta_do"
     assert header["versions"]["numpy"] == np.__version__
     assert set(header["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc",
-                                        "cpu_dma_latency"}
+                                        "cpu_dma_latency", "kernel_preemption"}
 
 
 def test_valve_stays_disabled_until_the_sensor_is_healthy_then_ramps_in(tmp_path: Path):

@@ -196,3 +196,27 @@ def test_latency_command_holds_the_request_unless_told_not_to(cli):
     off = json.loads(cli("latency", "--seconds", "0.2", "--priority", "0", "--json",
                          "--no-cpu-dma-latency", check=True).stdout)
     assert off["rt_status"]["cpu_dma_latency"] == "not requested"
+
+
+@pytest.mark.parametrize(("files", "model"), [
+    ({"/sys/kernel/realtime": "1",
+      "/proc/version": "Linux version 6.12.57+deb13-rt-amd64 #1 SMP PREEMPT_RT Debian"},
+     "PREEMPT_RT"),
+    ({"/proc/version": "Linux version 6.12.57+deb13-amd64 #1 SMP PREEMPT_DYNAMIC Debian"},
+     "PREEMPT_DYNAMIC"),
+    ({"/proc/version": "Linux version 5.10.0-28-amd64 #1 SMP Debian 5.10.209-2"},
+     "none (voluntary)"),
+    ({}, "unknown"),
+])
+def test_kernel_preemption_model_from_its_files(files: dict[str, str], model: str) -> None:
+    assert rt.preemption_model(files.get) == model
+
+
+def test_every_run_reports_the_kernel_preemption_model() -> None:
+    status = rt.setup(0, -1, False, False)
+    rt.restore(status)
+    version = Path("/proc/version").read_text()
+    found = status.steps["kernel_preemption"]
+    # This machine's model, as its version string (or /sys/kernel/realtime) names it
+    assert found.split()[0] in version or Path("/sys/kernel/realtime").exists() or (
+        found == "none (voluntary)")
