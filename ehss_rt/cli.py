@@ -62,6 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--plot", metavar="PNG")
     rep.add_argument("--csv", metavar="PATH")
     rep.add_argument("--mat", metavar="PATH")
+    rep.add_argument("--mf4", metavar="PATH", help="ASAM MDF 4 (needs the mdf extra)")
     rep.add_argument("--json", action="store_true")
     lat = sub.add_parser("latency", help="the loop's timing alone (like latency-test)")
     lat.add_argument("--rate", type=float, default=1000.0, metavar="HZ")
@@ -132,6 +133,25 @@ def build_parser() -> argparse.ArgumentParser:
             sw.add_argument("--popsize", type=int, metavar="N", help="population factor")
             sw.add_argument("--holdout", type=int, metavar="N",
                             help="held-out points for the before/after report")
+    cmp_ = sub.add_parser("compare", help="the paper's metrics of recordings side by side; "
+                                          "--paper table2: the paper's Table 2 on the bench")
+    cmp_.add_argument("recordings", nargs="*", metavar="REC")
+    cmp_.add_argument("--paper", choices=("table2",),
+                      help="run the paper's scenario with STA and STA+DO beside its table")
+    cmp_.add_argument("--config", help="--paper: the run config (default: bench-sim.toml)")
+    cmp_.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                      help="--paper: override a config value (repeatable)")
+    cmp_.add_argument("--plot", metavar="PNG", help="overlay of position, error and command")
+    cmp_.add_argument("--json", action="store_true")
+    doc = sub.add_parser("doctor", help="check the rig PC and the configured I/O before "
+                                        "anything moves (reads only)")
+    doc.add_argument("config", nargs="?", help="run config (default: bench-sim.toml)")
+    doc.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    doc.add_argument("--root", default="/", metavar="DIR",
+                     help="read the kernel's files under DIR (a captured tree)")
+    doc.add_argument("--latency-s", type=float, default=2.0, metavar="S",
+                     help="length of the latency test (0 = skip)")
+    doc.add_argument("--json", action="store_true")
     flt = sub.add_parser("faults", help="run the fault-injection matrix")
     flt.add_argument("--json", action="store_true")
     flt.add_argument("--paths", default="sim,modbus-tcp,modbus-rtu,serial,can",
@@ -241,6 +261,13 @@ def cmd_report(args: argparse.Namespace) -> int:
     path = Path(args.recording)
     if not path.is_file():
         raise ConfigError(f"recording not found: {path}")
+    if args.mf4:  # before any other output: without asammdf, one line and nothing else
+        from ehss_rt.mf4 import MdfUnavailable, require
+
+        try:
+            require()
+        except MdfUnavailable as exc:
+            raise ConfigError(str(exc)) from None
     out: dict[str, Any] = control_metrics(path)
     out["events"] = read_events(path)
     if args.plot:
@@ -249,6 +276,10 @@ def cmd_report(args: argparse.Namespace) -> int:
         out["csv"] = export_csv(path, args.csv)
     if args.mat:
         out["mat"] = export_mat(path, args.mat)
+    if args.mf4:
+        from ehss_rt.mf4 import export_mf4
+
+        out["mf4"] = export_mf4(path, args.mf4)
     if args.json:
         _print_json(out)
     else:
@@ -399,6 +430,52 @@ def cmd_tune(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from ehss_rt import compare
+
+    if args.paper:
+        if args.recordings or args.plot:
+            raise ConfigError("compare --paper runs its own two runs: give no recordings or "
+                              "--plot")
+        _quiet_log()
+        out = compare.paper_table2(args.config, args.set)
+        text = compare.format_table2
+    else:
+        if not args.recordings:
+            raise ConfigError("compare: give one or more recordings, or --paper table2")
+        if args.config or args.set:
+            raise ConfigError("compare: --config and --set go with --paper")
+        for rec in args.recordings:
+            if not Path(rec).is_file():
+                raise ConfigError(f"recording not found: {rec}")
+        try:
+            out = compare.compare(args.recordings, args.plot)
+        except ValueError as exc:  # not a recording, or one without a live cycle
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        text = compare.format_compare
+    if args.json:
+        _print_json(out)
+    else:
+        print(text(out))
+    return 0
+
+
+def cmd_doctor(args: argparse.Namespace) -> int:
+    from ehss_rt.doctor import Host, doctor, format_doctor
+
+    cfg = load_config(args.config, args.set)
+    if not Path(args.root).is_dir():
+        raise ConfigError(f"--root: no such directory: {args.root}")
+    # A HIL config's endpoints exist once its plant server runs: check them against it.
+    with _hil_server(cfg) as cfg_live:
+        out = doctor(cfg_live, Host(args.root), latency_s=args.latency_s)
+    if args.json:
+        _print_json(out)
+    else:
+        print(format_doctor(out))
+    return 0 if out["ok"] else 1
+
+
 def cmd_faults(args: argparse.Namespace) -> int:
     import os
 
@@ -446,6 +523,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_sweep(args)
         if args.command == "tune":
             return cmd_tune(args)
+        if args.command == "compare":
+            return cmd_compare(args)
+        if args.command == "doctor":
+            return cmd_doctor(args)
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
