@@ -41,9 +41,15 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no status line")
     p.add_argument("--console", metavar="[HOST:]PORT",
                    help="live console (web page + API) on HOST:PORT (default host 127.0.0.1)")
-    p.add_argument("--console-token", metavar="[NAME:]SECRET",
-                   help="operator token for every write (default: $EHSS_RT_CONSOLE_TOKEN, "
-                        "else one is generated and printed)")
+    p.add_argument("--console-token-file", metavar="PATH",
+                   help="operator token ([NAME:]SECRET, first line) for every write, from a "
+                        "file of mode 0600 (default: $EHSS_RT_CONSOLE_TOKEN, else one is "
+                        "generated and printed)")
+    # refused with its reason: a secret in argv is in /proc/PID/cmdline for every local user
+    p.add_argument("--console-token", help=argparse.SUPPRESS)
+    p.add_argument("--console-allow-host", action="append", default=[], metavar="NAME",
+                   help="a Host name a browser may reach the console by, beyond loopback "
+                        "names and the bind address (repeatable)")
     p.add_argument("--stream", metavar="udp://HOST:PORT",
                    help="stream channels as PlotJuggler UDP JSON")
 
@@ -160,11 +166,16 @@ def cmd_run(args: argparse.Namespace, dry_run: bool = False) -> int:
         from ehss_rt.runner import default_recording_path
 
         args.record = str(cfg["record"]["path"] or default_recording_path(cfg))
+    if args.console_token is not None:
+        raise ConfigError("--console-token: a secret on the command line is readable by every "
+                          "local user (/proc/PID/cmdline); put it in EHSS_RT_CONSOLE_TOKEN or "
+                          "in a file of mode 0600 given with --console-token-file")
     console = None
     if args.console is not None or args.stream is not None:
         from ehss_rt.console import make_options
 
-        console = make_options(args.console, args.console_token, args.stream)
+        console = make_options(args.console, args.stream, args.console_token_file,
+                               args.console_allow_host)
     wrap = work = None
     if dry_run and args.fault:
         from ehss_rt.faults import parse_faults, work_injector_for, wrapper_for

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from ehss_rt.procenv import side_process_env
+
 
 def start_status_process(args: Any, cfg: dict[str, Any]) -> subprocess.Popen[bytes] | None:
     path = args.record or cfg["record"]["path"]
@@ -24,7 +26,7 @@ def start_status_process(args: Any, cfg: dict[str, Any]) -> subprocess.Popen[byt
         return None
     proc = subprocess.Popen([sys.executable, "-m", "ehss_rt.status", str(path),
                              "--hz", str(cfg["loop"]["status_hz"]), "--parent",
-                             str(os.getpid())])
+                             str(os.getpid())], env=side_process_env())
     pin_away(proc.pid, cfg["loop"]["cpu"])
     return proc
 

@@ -88,8 +88,9 @@ def one_run(tmp: Path, i: int, seconds: float, rate: float, console: bool,
            "--set", "loop.overrun_max_total=1000000",
            "--set", "loop.overrun_max_consecutive=100000"]
     if console:
-        cmd += ["--console", "127.0.0.1:0", "--console-token", SECRET]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        cmd += ["--console", "127.0.0.1:0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "EHSS_RT_CONSOLE_TOKEN": SECRET})
     lines: list[str] = []
     url_seen = threading.Event()
     url: list[str] = []

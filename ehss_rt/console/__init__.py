@@ -16,17 +16,19 @@ import json
 import os
 import secrets
 import select
+import stat
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from ehss_rt.procenv import CONSOLE_TOKEN_ENV as TOKEN_ENV
+from ehss_rt.procenv import side_process_env
 from ehss_rt.schema import ConfigError
 
-TOKEN_ENV = "EHSS_RT_CONSOLE_TOKEN"
 DEFAULT_STREAM_HZ = 100.0
 _START_TIMEOUT_S = 30.0
 
@@ -41,6 +43,7 @@ class ConsoleOptions:
     token_generated: bool = False
     stream: tuple[str, int] | None = None  # PlotJuggler UDP target
     stream_hz: float = DEFAULT_STREAM_HZ
+    allow_hosts: list[str] = field(default_factory=list)  # Host names a browser may use
 
 
 def is_loopback(host: str) -> bool:
@@ -75,8 +78,31 @@ def parse_stream(text: str) -> tuple[str, int]:
     return parts.hostname, parts.port
 
 
-def make_options(console: str | None, token: str | None, stream: str | None) -> ConsoleOptions:
-    """The console's options from the command line and ``EHSS_RT_CONSOLE_TOKEN``.
+def _read_token_file(path: str) -> str:
+    """The first line of a token file that only its owner can read (mode 0600 or 0400)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    except OSError as exc:
+        raise ConfigError(f"--console-token-file {path}: {exc.strerror or exc}") from None
+    with os.fdopen(fd, "rb") as f:
+        st = os.fstat(f.fileno())  # the file opened, not a name that may change under us
+        if not stat.S_ISREG(st.st_mode):
+            raise ConfigError(f"--console-token-file {path}: not a regular file")
+        if st.st_mode & 0o077:
+            raise ConfigError(f"--console-token-file {path}: mode {st.st_mode & 0o777:04o} "
+                              f"lets others read the secret; chmod 600 {path}")
+        first = f.read(4096).split(b"\n", 1)[0]
+    try:
+        return first.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise ConfigError(f"--console-token-file {path}: not UTF-8 text") from None
+
+
+def make_options(console: str | None, stream: str | None, token_file: str | None = None,
+                 allow_hosts: list[str] | None = None) -> ConsoleOptions:
+    """The console's options from the command line, the token from ``token_file`` or
+    ``EHSS_RT_CONSOLE_TOKEN`` (never from the command line: /proc/PID/cmdline is readable
+    by every local user).
 
     A token is ``SECRET`` or ``NAME:SECRET`` (NAME is what the audit trail shows). Every write
     needs it; one is generated (and printed once) when none is given."""
@@ -85,13 +111,15 @@ def make_options(console: str | None, token: str | None, stream: str | None) -> 
         opts.host, opts.port = parse_address(console)
     if stream is not None:
         opts.stream = parse_stream(stream)
-    given = token if token is not None else os.environ.get(TOKEN_ENV, "")
+    opts.allow_hosts = [h.strip().strip("[]").lower() for h in allow_hosts or []]
+    given = (_read_token_file(token_file) if token_file is not None
+             else os.environ.get(TOKEN_ENV, ""))
     if given:
         name, sep, secret = given.partition(":")
         if not sep:
             name, secret = "operator", given
         if len(secret) < 8:
-            raise ConfigError("--console-token: the secret must have at least 8 characters")
+            raise ConfigError("console token: the secret must have at least 8 characters")
         opts.token_name, opts.token = (name or "operator")[:40], secret
     else:
         opts.token, opts.token_generated = secrets.token_urlsafe(18), True
@@ -108,8 +136,7 @@ class ConsoleProcess:
         self.url = ""
 
     def start(self) -> str:
-        env = dict(os.environ)
-        env.pop(TOKEN_ENV, None)  # the secret goes down the pipe, not through the environment
+        env = side_process_env()  # the secret goes down the pipe, not through the environment
         root = Path(__file__).resolve().parent.parent.parent
         if not {"site-packages", "dist-packages"}.intersection(root.parts):
             env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH"))
@@ -120,7 +147,8 @@ class ConsoleProcess:
         assert self.proc.stdin is not None and self.proc.stdout is not None
         o = self.options
         spec = {**self.spec, "host": o.host, "port": o.port, "http": o.http, "token": o.token,
-                "token_name": o.token_name, "stream": list(o.stream) if o.stream else None,
+                "token_name": o.token_name, "allow_hosts": o.allow_hosts,
+                "stream": list(o.stream) if o.stream else None,
                 "stream_hz": o.stream_hz, "loop_pid": os.getpid()}
         self.proc.stdin.write(json.dumps(spec).encode() + b"\n")
         self.proc.stdin.flush()
@@ -174,5 +202,5 @@ def announce(options: ConsoleOptions, url: str) -> None:
               f"(PlotJuggler UDP JSON)", file=sys.stderr)
     if options.http and options.token_generated:
         print(f"console token: {options.token_name}:{options.token}  (generated; give it "
-              f"with --console-token or {TOKEN_ENV} to choose your own)", file=sys.stderr)
+              f"with {TOKEN_ENV} or --console-token-file to choose your own)", file=sys.stderr)
     sys.stderr.flush()

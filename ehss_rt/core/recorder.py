@@ -79,6 +79,7 @@ from ehss_rt.core.recorder_writer import (
     RING_OFFSET,
     TAIL_INDEX,
 )
+from ehss_rt.procenv import side_process_env
 
 __all__ = ["MAGIC", "NullRecorder", "Recorder", "RunRecorder", "column", "encode_header",
            "events_path", "read_events", "read_header", "read_recording"]
@@ -411,7 +412,7 @@ class Recorder:
             shm.buf[start:end] = zeros[:end - start]
         self._ctrl = shm.buf[:CONTROL_BYTES].cast("Q")
         self._ring = shm.buf[RING_OFFSET:size]
-        env = dict(os.environ)
+        env = side_process_env()  # the writer needs no secret of this process's
         root = Path(__file__).resolve().parent.parent
         if not {"site-packages", "dist-packages"}.intersection(root.parts):
             # A checkout that may not be installed: make -m find it. Never for an installed

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import select
 import signal
 import subprocess
@@ -19,6 +18,7 @@ from typing import Any
 
 from ehss_rt.config import ConfigError
 from ehss_rt.log import get_logger
+from ehss_rt.procenv import side_process_env
 
 PLACEHOLDER = "@hil"
 
@@ -53,7 +53,7 @@ def start_server(cfg: dict[str, Any], extra: list[str] | None = None
     hil = cfg["hil"]
     cmd = [sys.executable, "-m", "ehss_rt.cli", "plant-server", "--protocol", hil["server"],
            cfg["_source"], *[str(a) for a in hil["args"]], *(extra or [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=side_process_env())
     deadline = time.monotonic() + hil["ready_timeout_s"]
     assert proc.stdout is not None
     line = ""

@@ -54,12 +54,12 @@ class LiveRun:
                "--set", "loop.overrun_max_consecutive=100000"]
         if console is not None:
             cmd += ["--console", console]
-        if token is not None:
-            cmd += ["--console-token", token]
         cmd += extra or []
+        # the token through the environment, as documented (never on the command line)
+        given = {"EHSS_RT_CONSOLE_TOKEN": token} if token is not None else {}
         self.proc = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE,
                                      stderr=subprocess.PIPE, text=True,
-                                     env={**os.environ, **(env or {})})
+                                     env={**os.environ, **given, **(env or {})})
         self.stderr: list[str] = []
         self.url = ""
         self._seen = threading.Event()
