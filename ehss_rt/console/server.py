@@ -16,6 +16,7 @@ import hmac
 import json
 import math
 import os
+import resource
 import signal
 import sys
 import time
@@ -27,7 +28,14 @@ from aiohttp import WSMsgType, web
 
 from ehss_rt.console import is_loopback
 from ehss_rt.console.capture import Capture, TriggerSpec
-from ehss_rt.console.paramsets import changes_from, diff, dumps, live_config
+from ehss_rt.console.paramsets import (
+    changes_from,
+    diff,
+    dumps,
+    live_config,
+    nesting_depth,
+    not_live,
+)
 from ehss_rt.console.stream import LIVE_CHANNELS, Tail, UdpStream, decimate
 from ehss_rt.console.tunables import ChangeError, Tunable, check_changes
 from ehss_rt.core.mailbox import APPLIED, REFUSED_STATE, MailboxClient
@@ -41,6 +49,12 @@ STATIC = Path(__file__).resolve().parent / "static"
 TICK_S = 0.02
 MAX_BODY_BYTES = 64 * 1024
 MAX_WS_CLIENTS = 16
+WS_RESERVED_FOR_TOKEN = 4  # of those, never taken by a page without the token
+# A connection that has not sent a whole request head this long after it opened (or after its
+# last answer) is closed: aiohttp's keep-alive timer, armed at connect, closes it (slowloris).
+HEAD_TIMEOUT_S = 5.0
+BODY_TIMEOUT_S = 5.0  # a body not all there by then: 408
+MAX_JSON_DEPTH = 16  # no request the console takes nests deeper than 3
 WS_QUEUE = 100  # messages per client (~2 s at 50/s); beyond: drop the oldest
 OPERATOR_IDLE_S = 30.0
 ACK_TIMEOUT_S = 5.0
@@ -49,7 +63,8 @@ MAX_BUCKETS_PER_TICK = 50
 
 
 class RateLimit:
-    """A token bucket per peer host: ``burst`` at once, ``rate_per_s`` sustained."""
+    """A token bucket per identity (the token's name, or ``anon@`` the peer address for a
+    request without the token): ``burst`` at once, ``rate_per_s`` sustained."""
 
     def __init__(self, rate_per_s: float, burst: float) -> None:
         self.rate, self.burst = rate_per_s, burst
@@ -82,8 +97,25 @@ def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
 
 
 def strict_json(text: str) -> Any:
-    """JSON as RFC 8259 has it: no NaN/Infinity tokens, no duplicate keys."""
-    return json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+    """JSON as RFC 8259 has it: no NaN/Infinity tokens, no duplicate keys, and (its section 9
+    lets a parser set one) a nesting limit, so nothing downstream recurses deeply."""
+    try:
+        out = json.loads(text, parse_constant=_reject_constant,
+                         object_pairs_hook=_no_duplicates)
+    except RecursionError:
+        raise ValueError(f"nested deeper than {MAX_JSON_DEPTH} levels") from None
+    if nesting_depth(out) > MAX_JSON_DEPTH:
+        raise ValueError(f"nested deeper than {MAX_JSON_DEPTH} levels")
+    return out
+
+
+def host_name(header: str) -> str:
+    """The name in a Host header, lower case, without port, brackets or a final dot."""
+    h = header.strip().lower()
+    if h.startswith("["):
+        end = h.find("]")
+        return h[1:end] if end > 0 else ""
+    return h.partition(":")[0].rstrip(".")
 
 
 def _error(status: int, message: str, **extra: Any) -> web.Response:
@@ -124,7 +156,11 @@ class Console:
         self.change_lock = asyncio.Lock()
         self.port = 0
         self.host = spec["host"]
-        self.loopback_only = is_loopback(self.host)
+        # Host names a browser may use (beside loopback names): a DNS-rebinding page reaches
+        # the console through a name of its own, which is not among them.
+        self.allowed_hosts = {h.lower() for h in spec.get("allow_hosts", [])}
+        if self.host not in ("0.0.0.0", "::", ""):
+            self.allowed_hosts.add(host_name(self.host))
         self.sets_saved = 0
         self.t0_epoch_ms: float | None = None
         self.stopped = asyncio.Event()
@@ -204,50 +240,67 @@ class Console:
         return host, f"{host}:{port}"
 
     def _host_ok(self, request: web.Request) -> bool:
-        """Bound to loopback, only loopback names in Host (a DNS-rebinding page cannot reach
-        the API through a name of its own)."""
-        if not self.loopback_only:
-            return True
-        host = request.host.rsplit(":", 1)[0].strip("[]") if request.host else ""
-        return is_loopback(host)
+        """Host names a loopback address or one of the allowed names (DNS rebinding)."""
+        name = host_name(request.headers.get("Host", ""))
+        return is_loopback(name) or name in self.allowed_hosts
 
     def _origin_ok(self, request: web.Request) -> bool:
         origin = request.headers.get("Origin")
-        return origin is None or origin == f"http://{request.host}"
+        return origin is None or origin == f"http://{request.headers.get('Host', '')}"
 
     def _token_ok(self, request: web.Request) -> bool:
         auth = request.headers.get("Authorization", "")
         scheme, _, given = auth.partition(" ")
         if scheme.lower() != "bearer":
             given = request.query.get("token", "") if request.method == "GET" else ""
-        given = given.strip().encode()
+        # aiohttp hands header bytes that are not UTF-8 over as surrogates: back to bytes
+        raw = given.strip().encode("utf-8", "surrogateescape")
         # the token as printed (NAME:SECRET) or the secret alone
-        return (hmac.compare_digest(given, self.token.encode())
-                or hmac.compare_digest(given, f"{self.token_name}:{self.token}".encode()))
+        return (hmac.compare_digest(raw, self.token.encode())
+                or hmac.compare_digest(raw, f"{self.token_name}:{self.token}".encode()))
 
     @web.middleware
     async def guard(self, request: web.Request, handler: Any) -> web.StreamResponse:
+        """Host, Origin, then who is asking (the token), then that identity's own rate limit:
+        a request without the token is charged to its address and can never use up the
+        operator's budget; an authenticated stop is never limited."""
         host, _ = self._peer(request)
         if not self._host_ok(request):
-            return _error(403, "Host header is not a loopback name")
-        if not self.read_limit.allow(host):
-            return _error(429, "too many requests: slow down")
+            return _error(403, "Host header is not a loopback name or an allowed name "
+                               "(--console-allow-host)")
+        authed = self._token_ok(request)
+        request["authed"] = authed
         if request.path.startswith("/api/"):
             if not self._origin_ok(request):
                 return _error(403, "cross-origin request refused")
-            if not is_loopback(host) and not self._token_ok(request):
+            if not authed and not is_loopback(host):
                 return _error(401, "viewing from another host needs the token")
+            stop = request.method == "POST" and request.path == "/api/stop"
+            identity = self.token_name if authed else f"anon@{host}"
+            if not (authed and stop) and not self.read_limit.allow(identity):
+                return _error(429, "too many requests: slow down")
+        # the page and its static files are constant: never limited, so a flood cannot keep
+        # the operator from loading the page
         return await handler(request)
 
-    async def _write_gate(self, request: web.Request) -> tuple[str, web.Response | None]:
-        """Rate limit, token, operator: every write passes here. Returns (who, refusal)."""
-        host, peer = self._peer(request)
+    def _authenticate(self, request: web.Request) -> tuple[str, web.Response | None]:
+        """(who, refusal): the token, and nothing else (a stop passes here only)."""
+        _, peer = self._peer(request)
         who = f"{self.token_name}@{peer}"
-        if not self.write_limit.allow(host):
-            return who, _error(429, "too many writes: at most 5 a second")
-        if not self._token_ok(request):
+        if not request.get("authed", False):
             return who, _error(401, "this write needs the operator token "
                                     "(Authorization: Bearer <token>)")
+        return who, None
+
+    async def _write_gate(self, request: web.Request) -> tuple[str, web.Response | None]:
+        """Token, then the operator's rate limit, then the one-operator lock: every write but
+        the stop passes here. Returns (who, refusal)."""
+        who, refused = self._authenticate(request)
+        if refused is not None:
+            return who, refused
+        if not self.write_limit.allow(self.token_name):
+            return who, _error(429, "too many writes: at most 5 a second")
+        host, _ = self._peer(request)
         client = request.headers.get("X-Console-Client", "")[:64] or host
         now = time.monotonic()
         op = self.operator
@@ -259,7 +312,13 @@ class Console:
         return who, None
 
     async def _body(self, request: web.Request) -> str:
-        raw = await request.read()  # aiohttp refuses more than client_max_size (413)
+        """The body as text; a body that trickles in slower than BODY_TIMEOUT_S is 408."""
+        try:
+            # aiohttp refuses more than client_max_size (413)
+            raw = await asyncio.wait_for(request.read(), BODY_TIMEOUT_S)
+        except TimeoutError:
+            raise web.HTTPRequestTimeout(text=json.dumps({"error": "request body too slow"}),
+                                         content_type="application/json") from None
         return raw.decode("utf-8")
 
     # -- handlers ------------------------------------------------------------------------
@@ -342,7 +401,8 @@ class Console:
         return web.json_response(out)
 
     async def post_stop(self, request: web.Request) -> web.Response:
-        who, refused = await self._write_gate(request)
+        # the token alone: no rate limit, no operator lock can refuse a stop
+        who, refused = self._authenticate(request)
         if refused is not None:
             return refused
         log.warning("console.stop", who=who)
@@ -418,9 +478,16 @@ class Console:
         if refused is not None:
             return refused
         try:
-            changes = changes_from(await self._body(request), self.tunables, self.live)
+            text = await self._body(request)
+            fixed = not_live(text, self.config, self.tunables)
+            changes = changes_from(text, self.tunables, self.live)
         except (ChangeError, UnicodeDecodeError) as exc:
             return _error(400, str(exc)[:300])
+        if fixed:
+            names = ", ".join(d["name"] for d in fixed[:8]) + (", ..." if len(fixed) > 8 else "")
+            return _error(409, f"the set differs from the running config in keys that cannot "
+                               f"change live ({names}); nothing applied: start a run with it, "
+                               "or leave those keys out", not_live=fixed)
         if not changes:
             return web.json_response({"applied_cycle": None, "values": {},
                                       "note": "the set matches the live values"})
@@ -434,19 +501,24 @@ class Console:
             texts = [self.live_toml() if body[k] == "live" else body[k] for k in ("a", "b")]
             if not all(isinstance(t, str) for t in texts):
                 raise ValueError("a and b must be TOML text")
-            return web.json_response({"diff": diff(*texts)})
-        except (ValueError, UnicodeDecodeError) as exc:
+            return web.json_response({"diff": diff(*texts, self.tunables)})
+        except (ValueError, UnicodeDecodeError, ChangeError) as exc:
             return _error(400, str(exc)[:300])
 
     # WebSocket
     async def websocket(self, request: web.Request) -> web.StreamResponse:
         if not self._origin_ok(request):
             return _error(403, "cross-origin WebSocket refused")
-        if len(self.clients) >= MAX_WS_CLIENTS:
-            return _error(503, "too many viewers")
+        authed = bool(request.get("authed", False))
+        anonymous = sum(not info["authed"] for info in self.clients.values())
+        if len(self.clients) >= MAX_WS_CLIENTS or (
+                not authed and anonymous >= MAX_WS_CLIENTS - WS_RESERVED_FOR_TOKEN):
+            return _error(503, f"too many viewers (at most {MAX_WS_CLIENTS}, "
+                               f"{WS_RESERVED_FOR_TOKEN} of them kept for pages with the token)")
         ws = web.WebSocketResponse(max_msg_size=4096, heartbeat=10.0)
         await ws.prepare(request)
-        info: dict[str, Any] = {"queue": asyncio.Queue(WS_QUEUE), "dropped": 0}
+        info: dict[str, Any] = {"queue": asyncio.Queue(WS_QUEUE), "dropped": 0,
+                                "authed": authed}
         self.clients[ws] = info
         await ws.send_str(json.dumps({"type": "hello", "channels": list(LIVE_CHANNELS),
                                       "rate_hz": self.rate_hz, "bucket": self.bucket,
@@ -515,13 +587,24 @@ def _demote() -> None:
         pass
 
 
+def _raise_fd_limit() -> None:
+    """Open files up to the hard limit: a flood of connections (each closed after
+    HEAD_TIMEOUT_S at most) must run out of the attacker's patience before our descriptors."""
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != hard:
+        with contextlib.suppress(ValueError, OSError):
+            resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))
+
+
 async def serve(spec: dict[str, Any], ppid: int) -> int:
+    _raise_fd_limit()
     console = Console(spec)
     loop = asyncio.get_running_loop()
     runner = None
     url = "-"
     if spec["http"]:
-        runner = web.AppRunner(console.app(), access_log=None, handle_signals=False)
+        runner = web.AppRunner(console.app(), access_log=None, handle_signals=False,
+                               keepalive_timeout=HEAD_TIMEOUT_S)
         await runner.setup()
         site = web.TCPSite(runner, spec["host"], spec["port"], reuse_address=True)
         try:

@@ -27,6 +27,20 @@ def _wait_capture(run, count: int, timeout_s: float = 30.0):
     raise AssertionError(f"no capture: {body}")
 
 
+def _toml(tree: dict, prefix: str = "") -> str:
+    """A minimal TOML writer for the test (tables and scalars), independent of the console's."""
+    lines, subs = [], []
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            subs.append((k, v))
+        else:
+            lines.append(f"{k} = {json.dumps(v)}")
+    out = (f"[{prefix}]\n" if prefix and lines else "") + "".join(f"{x}\n" for x in lines)
+    for k, v in subs:
+        out += _toml(v, f"{prefix}.{k}" if prefix else k)
+    return out
+
+
 def test_capture_sets_stream_and_report(live_run, tmp_path):
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
@@ -81,7 +95,7 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     assert code == 200 and os.path.exists(saved["path"])
     assert tomllib.loads(open(saved["path"]).read())["controller"]["sta"]["k1"] == 5.0
     code, d = run.post("/api/sets/diff", {"a": original, "b": saved["toml"]}, token=None)
-    assert code == 200 and {"name": K1, "a": 4.7, "b": 5.0} in d["diff"]
+    assert code == 200 and {"name": K1, "a": 4.7, "b": 5.0, "live": True} in d["diff"]
     code, d = run.post("/api/sets/diff", {"a": saved["toml"], "b": "live"}, token=None)
     assert code == 200 and d["diff"] == []
     time.sleep(0.3)
@@ -91,6 +105,28 @@ def test_capture_sets_stream_and_report(live_run, tmp_path):
     code, bad = run.request("POST", "/api/sets/load", raw=b"[controller\nk1 = ",
                             token="s3cret-token-for-tests")
     assert code == 400 and "TOML" in bad["error"]
+    # a set that differs in keys no running loop can change: refused, naming every one of
+    # them, nothing applied (the tunable k1 = 6.0 in it included); the diff marks them
+    other = tomllib.loads(original)
+    other["loop"]["rate_hz"] = 1000.0
+    other["controller"]["kind"] = "pid"
+    other["plant"]["model"] = "interval"
+    other["safety"]["stale_cycles"] += 7
+    other["controller"]["sta"]["k1"] = 6.0
+    text = _toml(other)
+    time.sleep(0.3)
+    code, refused = run.request("POST", "/api/sets/load", raw=text.encode(),
+                                token="s3cret-token-for-tests")
+    assert code == 409, refused
+    assert {d["name"] for d in refused["not_live"]} == {
+        "loop.rate_hz", "controller.kind", "plant.model", "safety.stale_cycles"}, refused
+    assert "loop.rate_hz" in refused["error"]
+    code, d = run.post("/api/sets/diff", {"a": "live", "b": text}, token=None)
+    assert code == 200
+    assert {(x["name"], x["live"]) for x in d["diff"]} == {
+        ("loop.rate_hz", False), ("controller.kind", False), ("plant.model", False),
+        ("safety.stale_cycles", False), (K1, True)}, d
+    assert run.get("/api/params")[1]["params"][K1]["value"] == 4.7
     time.sleep(0.3)
     code, ack = run.post("/api/params", {K1: 5.5})
     assert code == 200

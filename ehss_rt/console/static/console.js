@@ -336,7 +336,7 @@ async function doDiff() {
   const a = $("diff-a").files[0], b = $("diff-b").files[0];
   if (!a) return;
   const r = await api("POST", "/api/sets/diff", { a: await a.text(), b: b ? await b.text() : "live" });
-  $("set-out").textContent = r.ok ? (r.data.diff.length ? r.data.diff.map((d) => `${d.name}: ${fmt(d.a, 6)} | ${fmt(d.b, 6)}`).join("; ") : "no differences")
+  $("set-out").textContent = r.ok ? (r.data.diff.length ? r.data.diff.map((d) => `${d.name}${d.live ? "" : " (not live)"}: ${fmt(d.a, 6)} | ${fmt(d.b, 6)}`).join("; ") : "no differences")
     : `diff refused: ${r.data.error}`;
 }
 $("diff-a").onchange = doDiff; $("diff-b").onchange = doDiff;
