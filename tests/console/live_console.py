@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -37,6 +38,31 @@ def read_recording(path: Path | str) -> tuple[dict[str, Any], dict[str, Any]]:
     data = np.fromfile(path, dtype="<f8", offset=off, count=rows * n).reshape(rows, n)
     return header, {c: data[:, i] for i, c in enumerate(header["columns"])}
 
+
+
+def raw_request(url: str, method: str, path: str, headers: list[tuple[bytes, bytes]] | None = None,
+                body: bytes = b"", source: str | None = None, host: bytes | None = None,
+                timeout_s: float = 30.0) -> tuple[int, bytes]:
+    """One HTTP/1.1 request written byte by byte from RFC 9112 (any header bytes, any body,
+    from any local source address), ``Connection: close``; returns (status, body)."""
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    sock = socket.create_connection((u.hostname, u.port), timeout=timeout_s,
+                                    source_address=(source, 0) if source else None)
+    try:
+        head = [f"{method} {path} HTTP/1.1".encode(), b"Host: " + (host or u.netloc.encode()),
+                b"Connection: close", b"Content-Length: " + str(len(body)).encode()]
+        head += [k + b": " + v for k, v in headers or []]
+        sock.sendall(b"\r\n".join(head) + b"\r\n\r\n" + body)
+        got = b""
+        while chunk := sock.recv(65536):
+            got += chunk
+    finally:
+        sock.close()
+    status_line, _, rest = got.partition(b"\r\n")
+    _, _, payload = rest.partition(b"\r\n\r\n")
+    return int(status_line.split(b" ", 2)[1]), payload
 
 
 class LiveRun:
