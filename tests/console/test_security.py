@@ -14,7 +14,7 @@ import time
 from urllib.parse import urlsplit
 
 import pytest
-from live_console import SECRET, LiveRun
+from live_console import SECRET, LiveRun, raw_request
 
 K1 = "controller.sta.k1"
 
@@ -83,6 +83,54 @@ def test_bad_input_is_rejected_before_the_loop(run):
     assert _k1(run) == 4.7
     time.sleep(0.3)
     assert run.events() == before  # nothing reached the loop
+
+
+def _raw(run, method: str, path: str, body: bytes = b"", auth: bytes | None = SECRET.encode(),
+         host: bytes | None = None) -> tuple[int, dict]:
+    headers = [(b"Authorization", b"Bearer " + auth)] if auth is not None else []
+    status, payload = raw_request(run.url, method, path, headers, body, host=host)
+    return status, json.loads(payload) if payload.startswith(b"{") else {}
+
+
+def test_header_bytes_that_are_not_utf8_are_a_refusal_not_a_crash(run):
+    _settle_rate_limit()
+    for auth in (b"\xff\xfe\xfd", b"\xc3(" + SECRET.encode(), SECRET.encode() + b"\x80"):
+        status, body = _raw(run, "POST", "/api/params", b'{"controller.sta.k1": 5.0}', auth)
+        assert status == 401, (auth, body)
+        assert _raw(run, "GET", "/api/status", auth=auth)[0] == 200  # viewing: open here
+    assert _k1(run) == 4.7
+
+
+def _nested(depth: int) -> bytes:
+    return b"[" * depth + b"]" * depth
+
+
+DEEP = [  # (path, body): each well under 64 KiB
+    ("/api/params", _nested(30_000)),
+    ("/api/params", b'{"controller.sta.k1": ' + _nested(20) + b"}"),
+    ("/api/params", b'{"a": ' * 5000 + b"1" + b"}" * 5000),
+    ("/api/capture", b'{"channel": ' + _nested(30_000) + b"}"),
+    ("/api/sets/diff", _nested(30_000)),
+    ("/api/sets/diff", json.dumps({"a": "x = " + "[" * 30_000 + "]" * 30_000,
+                                   "b": "live"}).encode()),
+    ("/api/sets/diff", json.dumps({"a": "a" + ".a" * 20_000 + " = 1", "b": "live"}).encode()),
+    ("/api/sets/load", b"x = " + _nested(30_000)),
+    ("/api/sets/load", b"x = " + b"{a = " * 6000 + b"1" + b"}" * 6000),
+    ("/api/sets/load", b"a" + b".a" * 20_000 + b" = 1"),
+    ("/api/sets/load", b"[" + b"a." * 20_000 + b"a]\nk1 = 5.0"),
+]
+
+
+@pytest.mark.parametrize("path, body", DEEP, ids=[f"{p}-{i}" for i, (p, _) in enumerate(DEEP)])
+def test_deep_nesting_is_a_400_and_never_reaches_the_loop(run, path, body):
+    assert len(body) < 64 * 1024
+    time.sleep(0.21)  # under the write rate limit: judged on its content
+    before = run.events()
+    status, answer = _raw(run, "POST", path, body)
+    assert status == 400, (path, status, answer)
+    assert "nested" in answer["error"], answer
+    assert _k1(run) == 4.7
+    assert run.events() == before
 
 
 def test_a_huge_request_is_refused(run):
@@ -226,9 +274,21 @@ def test_a_flood_is_cut_off_and_never_reaches_the_loop(run):
 
 def test_non_loopback_bind_generates_and_prints_a_token_once(tmp_path):
     run = LiveRun(tmp_path, clock="real", rate_hz=100.0, duration_s=60.0,
-                  console="0.0.0.0:0", token=None, env={"EHSS_RT_CONSOLE_TOKEN": ""})
+                  console="0.0.0.0:0", token=None, env={"EHSS_RT_CONSOLE_TOKEN": ""},
+                  extra=["--console-allow-host", "rig-pc.example"])
     try:
         run.wait_for(lambda s: s["state"] == "running", what="running")
+        # bound beyond loopback, a DNS-rebinding page in this PC's own browser (a loopback
+        # peer, no token, a name of the attacker's in Host) gets nothing: not the page, not
+        # the status, not the WebSocket
+        port = urlsplit(run.url).port
+        for name in (b"rebind.example", b"rig-pc.example.evil", b"127.0.0.1.nip.io"):
+            host = name + b":" + str(port).encode()
+            for path in ("/", "/api/status", "/api/params", "/api/ws"):
+                assert _raw(run, "GET", path, auth=None, host=host)[0] == 403, (name, path)
+        for name in (b"127.0.0.1", b"localhost", b"rig-pc.example", b"RIG-PC.example."):
+            host = name + b":" + str(port).encode()
+            assert _raw(run, "GET", "/api/status", auth=None, host=host)[0] == 200, name
         lines = [line for line in run.stderr if "console token:" in line]
         assert len(lines) == 1
         token = re.search(r"console token: (\S+)", lines[0]).group(1)
