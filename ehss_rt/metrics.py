@@ -115,7 +115,7 @@ class MetricsTrace:
         t, r, x, e, u, st = (self.cols[name] for name in self.NAMES)
         n_rows = self.n_rows
 
-        # Every column of ehss_rt.core.loop.COLUMNS by position, so a call allocates nothing.
+        # Every column of ehss_rt.core.signals.COLUMNS by position, so a call allocates nothing.
         def append(t_s: float, cycle: int, reference_m: float, position_m: float,
                    error_m: float, u_cmd_v: float, u_out_v: float, u_applied_v: float,
                    s: float, velocity_est_mps: float, rho_hat: float, read_us: float,
