@@ -268,6 +268,20 @@ def cmd_report(args: argparse.Namespace) -> int:
             require()
         except MdfUnavailable as exc:
             raise ConfigError(str(exc)) from None
+    if path.suffix == ".npz":  # a sweep's table (results.npz): MF4 is its one export here
+        if not args.mf4 or args.plot or args.csv or args.mat:
+            raise ConfigError(f"{path}: a sweep table takes --mf4 only")
+        from ehss_rt.mf4 import export_table_mf4
+
+        try:
+            saved = export_table_mf4(path, args.mf4)
+        except ValueError as exc:
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        if args.json:
+            _print_json({"mf4": saved})
+        else:
+            print(f"  mf4  {saved}")
+        return 0
     out: dict[str, Any] = control_metrics(path)
     out["events"] = read_events(path)
     if args.plot:

@@ -6,6 +6,10 @@ are every other column, float64 as recorded (so a read-back is bit for bit), eac
 unit. The header comment holds the recording's header (config, versions, real-time status)
 as JSON; the recording's events (live changes, state changes) become MDF events at their
 time, the event as JSON in the event's comment.
+
+A sweep's table (``results.npz``) becomes one channel group too, one sample per row: the
+master axis is the row number (not a time), numbers stay float64 / int64, flags uint8,
+names fixed-width UTF-8 bytes.
 """
 
 from __future__ import annotations
@@ -22,7 +26,8 @@ from ehss_rt.core.recorder import read_events, read_recording
 INSTALL_HINT = ('MF4 export needs asammdf: pip install "ehss-rt[mdf]" (from a checkout: '
                 'pip install "./ehss-rt[mdf]")')
 # A column's unit from its name's suffix (the project's naming rule: names carry units).
-SUFFIX_UNITS = (("_mps", "m/s"), ("_us", "us"), ("_s", "s"), ("_m", "m"), ("_v", "V"))
+SUFFIX_UNITS = (("_mps", "m/s"), ("_us", "us"), ("_s", "s"), ("_m", "m"), ("_v", "V"),
+                ("_pct", "%"))
 
 
 class MdfUnavailable(RuntimeError):
@@ -86,6 +91,35 @@ def export_mf4(path: str | Path, mf4_path: str | Path) -> str:
             block.name = str(event.get("name") or event.get("kind") or "event")
             block.comment = json.dumps(event)
             mdf.events.append(block)
+        saved = mdf.save(mf4_path, overwrite=True)
+    finally:
+        mdf.close()
+    return str(saved)
+
+
+def export_table_mf4(npz_path: str | Path, mf4_path: str | Path) -> str:
+    """Write a sweep's table (``results.npz``: one array per column) as MDF 4.10."""
+    asammdf = require()
+    with np.load(npz_path, allow_pickle=False) as npz:
+        table = {name: npz[name] for name in npz.files}
+    if "row" not in table:
+        raise ValueError(f"{npz_path}: not a sweep table (no 'row' column)")
+    rows = np.arange(len(table["row"]), dtype=np.float64)
+    signals = []
+    for name, col in table.items():
+        encoding = None
+        if col.dtype.kind == "U":
+            col, encoding = np.char.encode(col, "utf-8"), "utf-8"
+        elif col.dtype.kind == "b":
+            col = col.astype(np.uint8)
+        signals.append(asammdf.Signal(np.ascontiguousarray(col), rows, name=name,
+                                      unit=unit_of(name), encoding=encoding))
+    mdf = asammdf.MDF(version="4.10")
+    try:
+        mdf.append(signals, acq_name="ehss-rt sweep",
+                   comment=f"sweep table {Path(npz_path).name}: the master axis is the row "
+                           "number, not a time")
+        mdf.header.author = "ehss-rt"
         saved = mdf.save(mf4_path, overwrite=True)
     finally:
         mdf.close()

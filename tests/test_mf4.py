@@ -103,3 +103,60 @@ def test_without_asammdf_one_line_and_exit_2(tmp_path: Path, recording: Path) ->
     assert len(lines) == 1 and 'pip install "ehss-rt[mdf]"' in lines[0]
     assert proc.stdout == ""
     assert not (tmp_path / "x.mf4").exists()
+
+
+def test_console_capture_exports_as_it_is(cli, tmp_path: Path, recording: Path) -> None:
+    """A capture window saved by the console's trigger engine is a recording: --mf4 takes it."""
+    from ehss_rt.console.capture import Capture, TriggerSpec
+    from ehss_rt.console.stream import RowRing
+
+    header, data = read_recording(recording)
+    columns = header["columns"]
+    ring = RowRing(len(data), len(columns))
+    cap = Capture(ring, columns, {"rate_hz": 1000.0, "config": header["config"]}, 1000.0,
+                  tmp_path, "run")
+    cap.arm(TriggerSpec.parse({"channel": "position_m", "level": float(data[500, 3]),
+                               "edge": "rising", "pre_fraction": 0.1, "length_s": 0.2,
+                               "mode": "single"}, columns, 1000.0))
+    ring.append(data)
+    saved = cap.feed()
+    assert saved is not None
+    out = json.loads(cli("report", saved["path"], "--mf4", "c.mf4", "--json",
+                         check=True).stdout)
+    _, rows = read_recording(saved["path"])
+    mdf = asammdf.MDF(tmp_path / out["mf4"])
+    try:
+        for i, name in enumerate(columns[1:], start=1):
+            assert np.array_equal(bits(mdf.get(name).samples), bits(rows[:, i])), name
+        assert json.loads(mdf.header.description)["capture"]["rows"] == len(rows) == 200
+    finally:
+        mdf.close()
+
+
+def test_sweep_table_exports(cli, tmp_path: Path) -> None:
+    # The columns a sweep writes (ehss_rt/sweep/results.py): ints, names, numbers, flags
+    table = {"row": np.arange(4), "point": np.array([0, 0, 1, 1]),
+             "controller": np.array(["sta", "sta_do", "sta", "sta_do"]),
+             "plant.beta": np.array([1.5e9, 1.5e9, 2.0e9, 2.0e9]),
+             "settled": np.array([True, True, False, True]),
+             "settling_time_s": np.array([20.3, 13.6, np.nan, 15.1]),
+             "overshoot_pct": np.array([0.6, 1.3, 9.0, 2.0]),
+             "trip": np.array(["none", "none", "position", "none"])}
+    np.savez(tmp_path / "results.npz", **table)
+    out = json.loads(cli("report", "results.npz", "--mf4", "t.mf4", "--json",
+                         check=True).stdout)
+    mdf = asammdf.MDF(tmp_path / out["mf4"])
+    try:
+        for name in ("plant.beta", "settling_time_s", "overshoot_pct"):
+            assert np.array_equal(bits(mdf.get(name).samples), bits(table[name])), name
+        assert mdf.get("row").samples.tolist() == [0, 1, 2, 3]
+        assert mdf.get("settled").samples.tolist() == [1, 1, 0, 1]
+        assert [b.decode() for b in mdf.get("trip").samples] == table["trip"].tolist()
+        assert [b.decode() for b in mdf.get("controller").samples] == [
+            "sta", "sta_do", "sta", "sta_do"]
+        assert mdf.get("settling_time_s").unit == "s"
+        assert mdf.get("overshoot_pct").unit == "%"
+    finally:
+        mdf.close()
+    bad = cli("report", "results.npz", "--csv", "x.csv")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
