@@ -319,7 +319,7 @@ def serial_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
     rows = []
     period_ms = 1000.0 / float(cfg["loop"]["rate_hz"])
     for key, port in _serial_ports(cfg):
-        where = host.path(port)
+        where = Path(port)  # the device itself, as configured; only its kernel files via host
         if not where.exists():
             rows.append(Check(f"serial port {port} ({key})", "absent", FAIL,
                               "plug the adapter in; use its /dev/serial/by-id/... path"))

@@ -141,7 +141,9 @@ def serial_tree(root: Path, latency_ms: int) -> Path:
                          [(16, 1000.0, FAIL), (16, 50.0, WARN), (1, 1000.0, OK)])
 def test_ftdi_latency_timer(tmp_path: Path, latency_ms: int, rate_hz: float, verdict: str
                             ) -> None:
-    port = "/dev/serial/by-id/usb-FTDI_FT232R_USB_UART_A10K1234-if00-port0"
+    # The port is a real path (here a file in the tree standing for the device node); the
+    # kernel's files about it are read under the root.
+    port = str(tmp_path / "dev/serial/by-id/usb-FTDI_FT232R_USB_UART_A10K1234-if00-port0")
     cfg = load_config("rig-serial.toml", [f'sensor.port="{port}"', f'valve.serial.port="{port}"',
                                           f"loop.rate_hz={rate_hz}"])
     out = doctor(cfg, Host(serial_tree(tmp_path, latency_ms)), probe=False)
@@ -156,6 +158,7 @@ def test_ftdi_latency_timer(tmp_path: Path, latency_ms: int, rate_hz: float, ver
 def test_missing_serial_port_fails(tmp_path: Path) -> None:
     cfg = load_config("rig-serial.toml")
     out = doctor(cfg, Host(tree(tmp_path, {})), probe=False)
+    assert not Path("/dev/ttyUSB0").exists()  # this machine has no such adapter
     assert find(out, "serial port /dev/ttyUSB0")["verdict"] == FAIL
 
 
@@ -250,3 +253,22 @@ def test_this_machine(cli) -> None:
     model = find(out, "kernel preemption")["found"].split()[0]
     assert model in version or Path("/sys/kernel/realtime").exists()
     assert proc.returncode == (0 if out["ok"] else 1)
+
+
+@pytest.mark.parametrize(("config", "io_rows"), [
+    # the server's pty is the port: present, no latency timer; then the map over RTU
+    ("hil-modbus-rtu.toml", ["serial port", "latency timer", "Modbus RTU"]),
+    ("hil-serial.toml", ["serial port", "latency timer"]),
+    # SLCAN: the adapter (here the server's pty) holds the bus state, not the kernel
+    ("hil-can.toml", ["serial port", "latency timer", "CAN slcan"]),
+])
+def test_cli_doctor_on_the_other_hil_configs(cli, tmp_path: Path, config: str,
+                                             io_rows: list[str]) -> None:
+    rt_rig_pc(tmp_path / "root")
+    out = json.loads(cli("doctor", config, "--root", "root", "--latency-s", "0",
+                         "--json").stdout)
+    for prefix in io_rows:
+        rows = [c for c in out["checks"] if c["what"].startswith(prefix)]
+        assert rows, prefix
+        want = NA if prefix == "CAN slcan" else OK
+        assert all(c["verdict"] == want for c in rows), rows
