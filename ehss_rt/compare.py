@@ -291,6 +291,8 @@ def format_table2(out: dict[str, Any]) -> str:
         "on the bench",
         f"  bench: {Path(sc['source']).name}, {sc['plant']} plant, gains preset "
         f"{sc['preset']!r}, {sc['rate_hz']:g} Hz, {sc['duration_s']:g} s, virtual clock",
+        "  the paper's Table 2 is from its rig with the Section 8 gains; the bench runs the same "
+        "scenario on the model (the Section 8 gains: --set controller.preset=\"experiment\")",
         "  the paper states neither its sample time nor whether a norm is a sum over samples "
         "or an integral: both are shown",
         f"  {'':<22}{'STA':>10}{'STA+DO':>10}{'DO change':>12}",
@@ -305,6 +307,6 @@ def format_table2(out: dict[str, Any]) -> str:
                          f"{_fmt(b['sta_do']):>10}{_fmt_pct(b['change_pct']):>12}")
     for kind, label in (("sta", "STA"), ("sta_do", "STA+DO")):
         m = out["runs"][kind]
-        lines.append(f"  {label}: settling {_fmt(m.get('settling_time_s'))} s, overshoot "
-                     f"{_fmt(m.get('overshoot_pct'))} %, trip {m.get('trip') or 'none'}")
+        lines.append(f"  {label}: settling {_fmt(m.get('settling_time_s'))} s (paper: 17 s), "
+                     f"overshoot {_fmt(m.get('overshoot_pct'))} %, trip {m.get('trip') or 'none'}")
     return "\n".join(lines)
