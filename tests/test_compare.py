@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from ehss_rt.compare import compare, config_differences
+from ehss_rt.compare import compare, config_differences, format_table2
 
 # Table 2 of the paper, as printed (experiment, Section 8): STA without / with estimation.
 PAPER_STA = {"u_l2": 359.67, "u_inf": 2.680, "e_l1": 791.03}
@@ -150,7 +150,7 @@ def test_paper_table2_beside_the_bench(cli) -> None:
     assert cols["e_l1"]["bench"][0]["change_pct"] < 0.0
     assert runs["sta"]["trip"] is None and runs["sta_do"]["trip"] is None
     assert out["scenario"]["duration_s"] == 30.0
-    text = cli("compare", "--paper", "table2", "--set", "loop.duration_s=2", check=True).stdout
+    text = format_table2(out)  # the text form of the same two runs
     for printed in ("359.67", "333.23", "2.680", "2.90", "791.03", "635.29", "-7.4 %",
                     "-19.7 %", "-8 %"):
         assert printed in text, printed
