@@ -88,7 +88,9 @@ def export_mf4(path: str | Path, mf4_path: str | Path) -> str:
                                else v4c.EVENT_CAUSE_TOOL,
                                sync_type=v4c.EVENT_SYNC_TYPE_S, sync_base=1,
                                sync_factor=float(t_s))
-            block.name = str(event.get("name") or event.get("kind") or "event")
+            # What a viewer shows on the time axis; the whole event is in the comment.
+            block.name = (f"{event.get('name') or event.get('kind') or 'event'} "
+                          f"{event.get('old')} -> {event.get('new')}")
             block.comment = json.dumps(event)
             mdf.events.append(block)
         saved = mdf.save(mf4_path, overwrite=True)

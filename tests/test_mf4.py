@@ -84,7 +84,8 @@ def test_every_channel_bit_for_bit_with_units(cli, tmp_path: Path, recording: Pa
         assert meta["versions"] == header["versions"]
         assert meta["rate_hz"] == header["rate_hz"]
         events = list(mdf.events)
-        assert [e.name for e in events] == ["controller.k1", "state"]
+        assert [e.name for e in events] == ["controller.k1 4.7 -> 5.0",
+                                            "state running -> tripped"]
         for e, want in zip(events, EVENTS, strict=True):
             assert e.sync_base * e.sync_factor == want["t_s"]
             assert json.loads(e.comment) == want
