@@ -74,6 +74,17 @@ class Host:
         return proc.stdout if proc.returncode == 0 else None
 
 
+def _int(text: str | None) -> int | None:
+    """A kernel file's integer; None when it is not one (a damaged or unexpected file)."""
+    try:
+        return int((text or "").strip())
+    except ValueError:
+        return None
+
+
+MAX_CPUS = 8192  # the kernel's NR_CPUS ceiling: a longer list is not a CPU list
+
+
 def cpu_list(text: str | None) -> set[int]:
     """"0-2,5" -> {0, 1, 2, 5}; "" or None -> set()."""
     cpus: set[int] = set()
@@ -82,10 +93,10 @@ def cpu_list(text: str | None) -> set[int]:
         if not part:
             continue
         lo, _, hi = part.partition("-")
-        try:
-            cpus.update(range(int(lo), int(hi or lo) + 1))
-        except ValueError:
+        first, last = _int(lo), _int(hi or lo)
+        if first is None or last is None or not 0 <= first <= last < MAX_CPUS:
             continue
+        cpus.update(range(first, last + 1))
     return cpus
 
 
@@ -162,15 +173,15 @@ def kernel_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
                           "transparent_hugepage/enabled (transparent_hugepage=madvise on the "
                           "command line)" if mode == "always" else ""))
 
-    runtime = host.read("/proc/sys/kernel/sched_rt_runtime_us")
-    period = host.read("/proc/sys/kernel/sched_rt_period_us") or "1000000"
+    runtime = _int(host.read("/proc/sys/kernel/sched_rt_runtime_us"))
+    period = _int(host.read("/proc/sys/kernel/sched_rt_period_us")) or 1_000_000
     if runtime is None:
         rows.append(Check("RT throttling", "unknown", NA, ""))
-    elif runtime.strip() == "-1":
+    elif runtime < 0:
         rows.append(Check("RT throttling", "off (sched_rt_runtime_us = -1)", OK,
                           "a runaway SCHED_FIFO task can hold its CPU: keep loop.cpu isolated"))
     else:
-        share = int(runtime) / max(1, int(period))
+        share = runtime / max(1, period)
         # The loop itself spins spin_us of each period at SCHED_FIFO, plus its work.
         need = min(1.0, float(loop.get("spin_us", 150.0)) * float(loop.get("rate_hz", 1000.0))
                    / 1e6 + 0.1)
@@ -213,8 +224,7 @@ def rights_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
     rtprio = _limit(limits, "Max realtime priority")
     nice = bool(caps >> CAP_SYS_NICE & 1)
     if priority > 0:
-        allowed = nice or (rtprio is not None and (rtprio == "unlimited"
-                                                   or int(rtprio) >= priority))
+        allowed = nice or rtprio == "unlimited" or (_int(rtprio) or 0) >= priority
         rows.append(Check(
             "real-time priority right", f"{who}, RLIMIT_RTPRIO {rtprio}, CAP_SYS_NICE "
             f"{'yes' if nice else 'no'}; loop.priority {priority}", OK if allowed else FAIL,
@@ -334,7 +344,11 @@ def serial_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
             rows.append(Check(f"latency timer of {name}", "none (not a USB-serial adapter "
                               "with one: a native UART, a pty, or CDC-ACM)", OK))
             continue
-        ms = int(timer)
+        ms = _int(timer)
+        if ms is None:
+            rows.append(Check(f"latency timer of {name}", f"unreadable ({timer!r})", WARN,
+                              f"cat /sys/bus/usb-serial/devices/{name}/latency_timer"))
+            continue
         verdict = OK if ms <= 1 else FAIL if ms >= period_ms else WARN
         rows.append(Check(
             f"latency timer of {name}", f"{ms} ms (loop period {period_ms:g} ms)", verdict,

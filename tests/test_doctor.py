@@ -4,13 +4,17 @@ an independent coupler that refuses, and this machine."""
 
 from __future__ import annotations
 
+import functools
 import json
 import socket
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ehss_rt.config import load_config
 from ehss_rt.doctor import FAIL, NA, OK, WARN, Host, doctor
@@ -272,3 +276,38 @@ def test_cli_doctor_on_the_other_hil_configs(cli, tmp_path: Path, config: str,
         assert rows, prefix
         want = NA if prefix == "CAN slcan" else OK
         assert all(c["verdict"] == want for c in rows), rows
+
+
+KERNEL_FILES = ("/proc/version", "/proc/cmdline", "/sys/kernel/realtime",
+                "/sys/devices/system/cpu/isolated", "/sys/devices/system/cpu/nohz_full",
+                "/sys/devices/system/cpu/online",
+                "/sys/devices/system/cpu/cpu1/cpufreq/scaling_governor",
+                "/sys/devices/system/cpu/smt/active",
+                "/sys/kernel/mm/transparent_hugepage/enabled",
+                "/proc/sys/kernel/sched_rt_runtime_us", "/proc/sys/kernel/sched_rt_period_us",
+                "/proc/swaps", "/proc/self/status", "/proc/self/limits",
+                "/sys/bus/usb-serial/devices/ttyUSB0/latency_timer",
+                "/sys/class/net/can0/operstate", "/ip-link/can0")
+
+
+@functools.cache
+def _fuzz_configs(port: str) -> tuple[dict[str, Any], ...]:
+    return (load_config("rig-can.toml", ["sensor.bitrate=500000"]),
+            load_config("rig-serial.toml", [f'sensor.port="{port}"',
+                                            f'valve.serial.port="{port}"']))
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.dictionaries(st.sampled_from(KERNEL_FILES),
+                       st.text(st.characters(codec="utf-8"), max_size=80)
+                       | st.from_regex(r"\A[0-9,\- ]{0,20}\Z")))
+def test_damaged_kernel_files_never_crash_the_doctor(tmp_path: Path, files: dict[str, str]
+                                                     ) -> None:
+    port = tmp_path / "ttyUSB0"  # the device; its latency timer is in the fuzzed tree
+    port.touch()
+    with tempfile.TemporaryDirectory(dir=tmp_path) as root:
+        tree(Path(root), files)
+        for cfg in _fuzz_configs(str(port)):
+            out = doctor(cfg, Host(root), probe=False)
+            assert {c["verdict"] for c in out["checks"]} <= {OK, WARN, FAIL, NA}
