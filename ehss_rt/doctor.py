@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ehss_rt.core.rt import VERSION_PATH, preemption_model
+from ehss_rt.core import rt
 
 OK, WARN, FAIL, NA = "OK", "WARN", "FAIL", "N/A"
 
@@ -104,8 +104,8 @@ def cpu_list(text: str | None) -> set[int]:
 
 def kernel_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
     rows = []
-    model = preemption_model(host.read)
-    release = (host.read(VERSION_PATH) or "").split(" ")[2:3]
+    model = rt.preemption_model(host.read)
+    release = (host.read(rt.VERSION_PATH) or "").split(" ")[2:3]
     rows.append(Check(
         "kernel preemption", f"{model} ({release[0] if release else 'no /proc/version'})",
         OK if model == "PREEMPT_RT" else WARN,
@@ -245,8 +245,6 @@ def rights_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
 def probe_checks(loop: dict[str, Any]) -> list[Check]:
     """Ask for what the loop will ask for (SCHED_FIFO at loop.priority, mlockall,
     /dev/cpu_dma_latency) in this process, and give it back at once."""
-    from ehss_rt.core import rt
-
     status = rt.setup(int(loop.get("priority", 0)), -1, bool(loop.get("mlockall", False)),
                       False, bool(loop.get("cpu_dma_latency", False)))
     rt.restore(status)
@@ -487,6 +485,8 @@ def doctor(cfg: dict[str, Any], host: Host | None = None, *, io: bool = True,
     are resolved), ``probe`` to try SCHED_FIFO, mlockall and /dev/cpu_dma_latency here."""
     host = host or Host("/")
     loop = cfg["loop"]
+    if loop["clock"] == "virtual":  # the runner asks for no real-time rights on it
+        loop = {**loop, "priority": 0, "mlockall": False, "cpu_dma_latency": False}
     rows = kernel_checks(host, loop) + rights_checks(host, loop)
     if probe:
         rows += probe_checks(loop)
