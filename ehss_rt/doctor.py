@@ -336,20 +336,21 @@ def serial_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
         rows.append(Check(f"serial port {port} ({key})", "present, read/write" if access
                           else "present, no read/write access", OK if access else FAIL,
                           "" if access else "usermod -aG dialout USER (log in again)"))
-        name = os.path.basename(os.path.realpath(where))
+        device = os.path.realpath(where)  # a /dev/serial/by-id/... link names its tty
+        name = os.path.basename(device)
         timer = host.read(f"/sys/bus/usb-serial/devices/{name}/latency_timer")
         if timer is None:
-            rows.append(Check(f"latency timer of {name}", "none (not a USB-serial adapter "
+            rows.append(Check(f"latency timer of {device}", "none (not a USB-serial adapter "
                               "with one: a native UART, a pty, or CDC-ACM)", OK))
             continue
         ms = _int(timer)
         if ms is None:
-            rows.append(Check(f"latency timer of {name}", f"unreadable ({timer!r})", WARN,
+            rows.append(Check(f"latency timer of {device}", f"unreadable ({timer!r})", WARN,
                               f"cat /sys/bus/usb-serial/devices/{name}/latency_timer"))
             continue
         verdict = OK if ms <= 1 else FAIL if ms >= period_ms else WARN
         rows.append(Check(
-            f"latency timer of {name}", f"{ms} ms (loop period {period_ms:g} ms)", verdict,
+            f"latency timer of {device}", f"{ms} ms (loop period {period_ms:g} ms)", verdict,
             "" if verdict == OK else f"udev rule {FTDI_UDEV_FILE}: {FTDI_UDEV_RULE} "
             f"(now: echo 1 > /sys/bus/usb-serial/devices/{name}/latency_timer)"))
     return rows

@@ -153,7 +153,8 @@ def test_ftdi_latency_timer(tmp_path: Path, latency_ms: int, rate_hz: float, ver
     out = doctor(cfg, Host(serial_tree(tmp_path, latency_ms)), probe=False)
     assert find(out, "serial port")["verdict"] == OK  # one row: both roles share the port
     assert sum(c["what"].startswith("serial port") for c in out["checks"]) == 1
-    timer = find(out, "latency timer of ttyUSB0")  # found through the by-id link
+    timer = find(out, "latency timer of")
+    assert timer["what"].endswith("/dev/ttyUSB0")  # found through the by-id link
     assert timer["verdict"] == verdict
     if verdict != OK:
         assert 'ATTR{latency_timer}="1"' in timer["fix"]
