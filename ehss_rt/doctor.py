@@ -15,6 +15,7 @@ import os
 import re
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -403,9 +404,14 @@ def can_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
     return rows
 
 
-def _modbus_reads(cfg: dict[str, Any]) -> list[tuple[dict[str, Any], str, int, int, int]]:
-    """(connection, what, function code, address, count) of every configured register."""
-    from ehss_rt.drivers.modbus_io import RegisterCodec
+Read = tuple[dict[str, Any], str, int, int, int, Callable[[list[int]], str] | None]
+
+
+def _modbus_reads(cfg: dict[str, Any]) -> list[Read]:
+    """(connection, what, function code, address, count, meaning) of every configured
+    register; ``meaning(registers)`` reads the value in units through the drivers' own
+    codecs and scales (the drivers are built, not opened)."""
+    from ehss_rt.drivers.modbus_io import ModbusAnalogOutput, ModbusPositionSensor
     from ehss_rt.drivers.modbus_wire import (
         READ_COILS,
         READ_DISCRETE_INPUTS,
@@ -415,26 +421,37 @@ def _modbus_reads(cfg: dict[str, Any]) -> list[tuple[dict[str, Any], str, int, i
 
     tables = {"input": READ_INPUT, "holding": READ_HOLDING, "coil": READ_COILS,
               "discrete_input": READ_DISCRETE_INPUTS}
-    reads = []
+    reads: list[Read] = []
     sensor, valve = cfg["sensor"], cfg["valve"]
     if sensor["driver"] == "modbus":
-        count = RegisterCodec(sensor["format"]).count
-        reads.append((sensor, "position", tables[sensor["table"]], sensor["address"], count))
+        pos = ModbusPositionSensor(sensor, cfg)
+        reads.append((sensor, "position", tables[sensor["table"]], sensor["address"],
+                      pos.codec.count,
+                      lambda regs: f"{pos.scale.to_value(pos.codec.decode(regs)):.4f} m"))
         if sensor["status"]["table"] != "none":
             st = sensor["status"]
-            reads.append((sensor, "sensor status", tables[st["table"]], st["address"], 1))
+            reads.append((sensor, "sensor status", tables[st["table"]], st["address"], 1, None))
     if valve.get("transport") == "modbus":
         vm = valve["modbus"]
-        reads.append((vm, "valve reference (AO)", READ_HOLDING, vm["address"], 1))
+        ao = ModbusAnalogOutput(vm, cfg)
+        reads.append((vm, "valve reference (AO)", READ_HOLDING, vm["address"], ao.codec.count,
+                      lambda regs: f"{ao.scale.raw_to_volts(ao.codec.decode(regs)):+.3f} V"))
         for name in ("enable", "fault", "estop"):
             sig = vm[name]
             if sig["kind"] != "none":
-                reads.append((vm, f"valve {name}", tables[sig["kind"]], sig["address"], 1))
+                reads.append((vm, f"valve {name}", tables[sig["kind"]], sig["address"], 1,
+                              None))
         if vm["monitor"]["table"] != "none":
             mon = vm["monitor"]
-            reads.append((vm, "valve monitor", tables[mon["table"]], mon["address"], 1))
+
+            def monitor_v(regs: list[int]) -> str:
+                return f"{ao.monitor_scale.raw_to_volts(ao.monitor_codec.decode(regs)):+.3f} V"
+
+            reads.append((vm, "valve monitor", tables[mon["table"]], mon["address"],
+                          ao.monitor_codec.count, monitor_v))
         if vm["watchdog"]["address"] >= 0:
-            reads.append((vm, "coupler watchdog", READ_HOLDING, vm["watchdog"]["address"], 1))
+            reads.append((vm, "coupler watchdog", READ_HOLDING, vm["watchdog"]["address"], 1,
+                          None))
     return reads
 
 
@@ -448,7 +465,7 @@ def modbus_checks(cfg: dict[str, Any]) -> list[Check]:
     buses: dict[tuple[str, str], Any] = {}
     names = {1: "coil", 2: "discrete input", 3: "holding register", 4: "input register"}
     try:
-        for conn, what, fc, address, count in _modbus_reads(cfg):
+        for conn, what, fc, address, count, meaning in _modbus_reads(cfg):
             key = (conn["mode"], conn["endpoint"])
             where = f"Modbus {conn['mode'].upper()} {conn['endpoint']} unit {conn['unit']}"
             if key not in buses:
@@ -469,7 +486,8 @@ def modbus_checks(cfg: dict[str, Any]) -> list[Check]:
             label = f"{where}: {what}, {names[fc]} {address}"
             if bus.link.exchange(req, deadline, conn["timeout_ms"]) == REPLY_OK:
                 value = req.bits[:count] if req.bits else req.registers[:count]
-                rows.append(Check(label, f"answered: {value}", OK))
+                shown = f" = {meaning(req.registers)}" if meaning is not None else ""
+                rows.append(Check(label, f"answered: {value}{shown}", OK))
             else:
                 rows.append(Check(label, req.reason, FAIL, "the coupler's process image "
                                   "and the config's addresses, tables and unit id"))

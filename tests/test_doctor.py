@@ -207,9 +207,12 @@ def test_modbus_reads_every_register_and_writes_nothing(tmp_path: Path) -> None:
     rows = [c for c in out["checks"] if c["what"].startswith("Modbus")]
     found = {c["what"].split(": ", 1)[1]: c for c in rows}
     assert all(c["verdict"] == OK for c in rows), rows
-    assert found["position, input register 0"]["found"] == "answered: [13824]"
-    assert found["valve reference (AO), holding register 0"]["found"] == "answered: [1234]"
-    assert found["valve monitor, input register 1"]["found"] == "answered: [1234]"
+    # The config's scaling: 0..27648 counts = 0..0.3 m; -32767..32767 = -10..+10 V
+    assert found["position, input register 0"]["found"] == "answered: [13824] = 0.1500 m"
+    ao_v = 1234 / 32767 * 10.0  # 0.377 V
+    assert found["valve reference (AO), holding register 0"]["found"] == (
+        f"answered: [1234] = {ao_v:+.3f} V")
+    assert found["valve monitor, input register 1"]["found"] == f"answered: [1234] = {ao_v:+.3f} V"
     assert {"valve enable, coil 0", "valve fault, discrete input 0",
             "valve estop, discrete input 1"} <= set(found)
     assert coupler.writes == []  # nothing enabled, centred or armed
