@@ -41,11 +41,10 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A real bench run (1 s, virtual clock), its event stream written here by hand in the
     documented format (one JSON object per line), one sample set to values a careless
     conversion would change (NaN, -0.0, inf, a subnormal, 2**53 + 1 as float64)."""
-    from conftest import run_cli
-
     d = tmp_path_factory.mktemp("mf4")
-    run_cli("run", "--clock", "virtual", "--duration", "1", "--record", "r.ehrec",
-            "--no-plot", "--quiet", cwd=d, check=True)
+    subprocess.run([sys.executable, "-m", "ehss_rt.cli", "run", "--clock", "virtual",
+                    "--duration", "1", "--record", "r.ehrec", "--no-plot", "--quiet"],
+                   cwd=d, check=True, capture_output=True, timeout=240)
     path = d / "r.ehrec"
     header, data = read_recording(path)
     specials = np.array([np.nan, -0.0, np.inf, 5e-324, float(2**53)])
