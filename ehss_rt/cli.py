@@ -483,10 +483,13 @@ def cmd_doctor(args: argparse.Namespace) -> int:
     # A HIL config's endpoints exist once its plant server runs: check them against it.
     with _hil_server(cfg) as cfg_live:
         out = doctor(cfg_live, Host(args.root), latency_s=args.latency_s)
-    if args.json:
-        _print_json(out)
-    else:
-        print(format_doctor(out))
+    try:
+        if args.json:
+            _print_json(out)
+        else:
+            print(format_doctor(out))
+    except BrokenPipeError:  # `doctor | head` still exits with the verdict
+        _reader_left()
     return 0 if out["ok"] else 1
 
 
@@ -505,6 +508,13 @@ def cmd_faults(args: argparse.Namespace) -> int:
     else:
         print(format_matrix(rows))
     return 0 if all(r["pass"] for r in rows) else 1
+
+
+def _reader_left() -> None:
+    """stdout's reader is gone: send the rest (and the exit's flush) to /dev/null."""
+    import os
+
+    os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -544,6 +554,11 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ehss-rt: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG
+    # `ehss-rt ... | head`: the reader left; not an error of ours. Before `except Exception`,
+    # which would catch it first and re-raise it.
+    except BrokenPipeError:
+        _reader_left()
+        return 0
     except Exception as exc:
         from ehss_rt.runner import DriverSetupError
 
@@ -555,11 +570,6 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_DRIVER_ERROR
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:  # `ehss-rt ... | head`: the reader left; not an error of ours
-        import os
-
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
     return EXIT_CONFIG
 
 

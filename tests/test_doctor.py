@@ -7,6 +7,7 @@ from __future__ import annotations
 import functools
 import json
 import socket
+import subprocess
 import sys
 import tempfile
 from pathlib import Path
@@ -315,3 +316,17 @@ def test_damaged_kernel_files_never_crash_the_doctor(tmp_path: Path, files: dict
         for cfg in _fuzz_configs(str(port)):
             out = doctor(cfg, Host(root), probe=False)
             assert {c["verdict"] for c in out["checks"]} <= {OK, WARN, FAIL, NA}
+
+
+def test_a_reader_that_leaves_is_not_an_error(tmp_path: Path) -> None:
+    """`ehss-rt doctor | head`: stdout closed before the table is written; the exit code is
+    still the verdict (a FAIL on the stock desktop: its user has no real-time rights)."""
+    stock_desktop(tmp_path / "root")
+    proc = subprocess.Popen([sys.executable, "-m", "ehss_rt.cli", "doctor", "--root",
+                             str(tmp_path / "root"), "--latency-s", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1, err
+    assert "Traceback" not in err
