@@ -15,11 +15,12 @@ import os
 import re
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ehss_rt.core.rt import VERSION_PATH, preemption_model
+from ehss_rt.core import rt
 
 OK, WARN, FAIL, NA = "OK", "WARN", "FAIL", "N/A"
 
@@ -74,6 +75,17 @@ class Host:
         return proc.stdout if proc.returncode == 0 else None
 
 
+def _int(text: str | None) -> int | None:
+    """A kernel file's integer; None when it is not one (a damaged or unexpected file)."""
+    try:
+        return int((text or "").strip())
+    except ValueError:
+        return None
+
+
+MAX_CPUS = 8192  # the kernel's NR_CPUS ceiling: a longer list is not a CPU list
+
+
 def cpu_list(text: str | None) -> set[int]:
     """"0-2,5" -> {0, 1, 2, 5}; "" or None -> set()."""
     cpus: set[int] = set()
@@ -82,10 +94,10 @@ def cpu_list(text: str | None) -> set[int]:
         if not part:
             continue
         lo, _, hi = part.partition("-")
-        try:
-            cpus.update(range(int(lo), int(hi or lo) + 1))
-        except ValueError:
+        first, last = _int(lo), _int(hi or lo)
+        if first is None or last is None or not 0 <= first <= last < MAX_CPUS:
             continue
+        cpus.update(range(first, last + 1))
     return cpus
 
 
@@ -93,8 +105,8 @@ def cpu_list(text: str | None) -> set[int]:
 
 def kernel_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
     rows = []
-    model = preemption_model(host.read)
-    release = (host.read(VERSION_PATH) or "").split(" ")[2:3]
+    model = rt.preemption_model(host.read)
+    release = (host.read(rt.VERSION_PATH) or "").split(" ")[2:3]
     rows.append(Check(
         "kernel preemption", f"{model} ({release[0] if release else 'no /proc/version'})",
         OK if model == "PREEMPT_RT" else WARN,
@@ -162,15 +174,15 @@ def kernel_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
                           "transparent_hugepage/enabled (transparent_hugepage=madvise on the "
                           "command line)" if mode == "always" else ""))
 
-    runtime = host.read("/proc/sys/kernel/sched_rt_runtime_us")
-    period = host.read("/proc/sys/kernel/sched_rt_period_us") or "1000000"
+    runtime = _int(host.read("/proc/sys/kernel/sched_rt_runtime_us"))
+    period = _int(host.read("/proc/sys/kernel/sched_rt_period_us")) or 1_000_000
     if runtime is None:
         rows.append(Check("RT throttling", "unknown", NA, ""))
-    elif runtime.strip() == "-1":
+    elif runtime < 0:
         rows.append(Check("RT throttling", "off (sched_rt_runtime_us = -1)", OK,
                           "a runaway SCHED_FIFO task can hold its CPU: keep loop.cpu isolated"))
     else:
-        share = int(runtime) / max(1, int(period))
+        share = runtime / max(1, period)
         # The loop itself spins spin_us of each period at SCHED_FIFO, plus its work.
         need = min(1.0, float(loop.get("spin_us", 150.0)) * float(loop.get("rate_hz", 1000.0))
                    / 1e6 + 0.1)
@@ -213,8 +225,7 @@ def rights_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
     rtprio = _limit(limits, "Max realtime priority")
     nice = bool(caps >> CAP_SYS_NICE & 1)
     if priority > 0:
-        allowed = nice or (rtprio is not None and (rtprio == "unlimited"
-                                                   or int(rtprio) >= priority))
+        allowed = nice or rtprio == "unlimited" or (_int(rtprio) or 0) >= priority
         rows.append(Check(
             "real-time priority right", f"{who}, RLIMIT_RTPRIO {rtprio}, CAP_SYS_NICE "
             f"{'yes' if nice else 'no'}; loop.priority {priority}", OK if allowed else FAIL,
@@ -235,8 +246,6 @@ def rights_checks(host: Host, loop: dict[str, Any]) -> list[Check]:
 def probe_checks(loop: dict[str, Any]) -> list[Check]:
     """Ask for what the loop will ask for (SCHED_FIFO at loop.priority, mlockall,
     /dev/cpu_dma_latency) in this process, and give it back at once."""
-    from ehss_rt.core import rt
-
     status = rt.setup(int(loop.get("priority", 0)), -1, bool(loop.get("mlockall", False)),
                       False, bool(loop.get("cpu_dma_latency", False)))
     rt.restore(status)
@@ -319,7 +328,7 @@ def serial_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
     rows = []
     period_ms = 1000.0 / float(cfg["loop"]["rate_hz"])
     for key, port in _serial_ports(cfg):
-        where = host.path(port)
+        where = Path(port)  # the device itself, as configured; only its kernel files via host
         if not where.exists():
             rows.append(Check(f"serial port {port} ({key})", "absent", FAIL,
                               "plug the adapter in; use its /dev/serial/by-id/... path"))
@@ -328,16 +337,21 @@ def serial_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
         rows.append(Check(f"serial port {port} ({key})", "present, read/write" if access
                           else "present, no read/write access", OK if access else FAIL,
                           "" if access else "usermod -aG dialout USER (log in again)"))
-        name = os.path.basename(os.path.realpath(where))
+        device = os.path.realpath(where)  # a /dev/serial/by-id/... link names its tty
+        name = os.path.basename(device)
         timer = host.read(f"/sys/bus/usb-serial/devices/{name}/latency_timer")
         if timer is None:
-            rows.append(Check(f"latency timer of {name}", "none (not a USB-serial adapter "
+            rows.append(Check(f"latency timer of {device}", "none (not a USB-serial adapter "
                               "with one: a native UART, a pty, or CDC-ACM)", OK))
             continue
-        ms = int(timer)
+        ms = _int(timer)
+        if ms is None:
+            rows.append(Check(f"latency timer of {device}", f"unreadable ({timer!r})", WARN,
+                              f"cat /sys/bus/usb-serial/devices/{name}/latency_timer"))
+            continue
         verdict = OK if ms <= 1 else FAIL if ms >= period_ms else WARN
         rows.append(Check(
-            f"latency timer of {name}", f"{ms} ms (loop period {period_ms:g} ms)", verdict,
+            f"latency timer of {device}", f"{ms} ms (loop period {period_ms:g} ms)", verdict,
             "" if verdict == OK else f"udev rule {FTDI_UDEV_FILE}: {FTDI_UDEV_RULE} "
             f"(now: echo 1 > /sys/bus/usb-serial/devices/{name}/latency_timer)"))
     return rows
@@ -390,9 +404,14 @@ def can_checks(host: Host, cfg: dict[str, Any]) -> list[Check]:
     return rows
 
 
-def _modbus_reads(cfg: dict[str, Any]) -> list[tuple[dict[str, Any], str, int, int, int]]:
-    """(connection, what, function code, address, count) of every configured register."""
-    from ehss_rt.drivers.modbus_io import RegisterCodec
+Read = tuple[dict[str, Any], str, int, int, int, Callable[[list[int]], str] | None]
+
+
+def _modbus_reads(cfg: dict[str, Any]) -> list[Read]:
+    """(connection, what, function code, address, count, meaning) of every configured
+    register; ``meaning(registers)`` reads the value in units through the drivers' own
+    codecs and scales (the drivers are built, not opened)."""
+    from ehss_rt.drivers.modbus_io import ModbusAnalogOutput, ModbusPositionSensor
     from ehss_rt.drivers.modbus_wire import (
         READ_COILS,
         READ_DISCRETE_INPUTS,
@@ -402,26 +421,37 @@ def _modbus_reads(cfg: dict[str, Any]) -> list[tuple[dict[str, Any], str, int, i
 
     tables = {"input": READ_INPUT, "holding": READ_HOLDING, "coil": READ_COILS,
               "discrete_input": READ_DISCRETE_INPUTS}
-    reads = []
+    reads: list[Read] = []
     sensor, valve = cfg["sensor"], cfg["valve"]
     if sensor["driver"] == "modbus":
-        count = RegisterCodec(sensor["format"]).count
-        reads.append((sensor, "position", tables[sensor["table"]], sensor["address"], count))
+        pos = ModbusPositionSensor(sensor, cfg)
+        reads.append((sensor, "position", tables[sensor["table"]], sensor["address"],
+                      pos.codec.count,
+                      lambda regs: f"{pos.scale.to_value(pos.codec.decode(regs)):.4f} m"))
         if sensor["status"]["table"] != "none":
             st = sensor["status"]
-            reads.append((sensor, "sensor status", tables[st["table"]], st["address"], 1))
+            reads.append((sensor, "sensor status", tables[st["table"]], st["address"], 1, None))
     if valve.get("transport") == "modbus":
         vm = valve["modbus"]
-        reads.append((vm, "valve reference (AO)", READ_HOLDING, vm["address"], 1))
+        ao = ModbusAnalogOutput(vm, cfg)
+        reads.append((vm, "valve reference (AO)", READ_HOLDING, vm["address"], ao.codec.count,
+                      lambda regs: f"{ao.scale.raw_to_volts(ao.codec.decode(regs)):+.3f} V"))
         for name in ("enable", "fault", "estop"):
             sig = vm[name]
             if sig["kind"] != "none":
-                reads.append((vm, f"valve {name}", tables[sig["kind"]], sig["address"], 1))
+                reads.append((vm, f"valve {name}", tables[sig["kind"]], sig["address"], 1,
+                              None))
         if vm["monitor"]["table"] != "none":
             mon = vm["monitor"]
-            reads.append((vm, "valve monitor", tables[mon["table"]], mon["address"], 1))
+
+            def monitor_v(regs: list[int]) -> str:
+                return f"{ao.monitor_scale.raw_to_volts(ao.monitor_codec.decode(regs)):+.3f} V"
+
+            reads.append((vm, "valve monitor", tables[mon["table"]], mon["address"],
+                          ao.monitor_codec.count, monitor_v))
         if vm["watchdog"]["address"] >= 0:
-            reads.append((vm, "coupler watchdog", READ_HOLDING, vm["watchdog"]["address"], 1))
+            reads.append((vm, "coupler watchdog", READ_HOLDING, vm["watchdog"]["address"], 1,
+                          None))
     return reads
 
 
@@ -435,7 +465,7 @@ def modbus_checks(cfg: dict[str, Any]) -> list[Check]:
     buses: dict[tuple[str, str], Any] = {}
     names = {1: "coil", 2: "discrete input", 3: "holding register", 4: "input register"}
     try:
-        for conn, what, fc, address, count in _modbus_reads(cfg):
+        for conn, what, fc, address, count, meaning in _modbus_reads(cfg):
             key = (conn["mode"], conn["endpoint"])
             where = f"Modbus {conn['mode'].upper()} {conn['endpoint']} unit {conn['unit']}"
             if key not in buses:
@@ -456,7 +486,8 @@ def modbus_checks(cfg: dict[str, Any]) -> list[Check]:
             label = f"{where}: {what}, {names[fc]} {address}"
             if bus.link.exchange(req, deadline, conn["timeout_ms"]) == REPLY_OK:
                 value = req.bits[:count] if req.bits else req.registers[:count]
-                rows.append(Check(label, f"answered: {value}", OK))
+                shown = f" = {meaning(req.registers)}" if meaning is not None else ""
+                rows.append(Check(label, f"answered: {value}{shown}", OK))
             else:
                 rows.append(Check(label, req.reason, FAIL, "the coupler's process image "
                                   "and the config's addresses, tables and unit id"))
@@ -473,6 +504,8 @@ def doctor(cfg: dict[str, Any], host: Host | None = None, *, io: bool = True,
     are resolved), ``probe`` to try SCHED_FIFO, mlockall and /dev/cpu_dma_latency here."""
     host = host or Host("/")
     loop = cfg["loop"]
+    if loop["clock"] == "virtual":  # the runner asks for no real-time rights on it
+        loop = {**loop, "priority": 0, "mlockall": False, "cpu_dma_latency": False}
     rows = kernel_checks(host, loop) + rights_checks(host, loop)
     if probe:
         rows += probe_checks(loop)

@@ -4,13 +4,18 @@ an independent coupler that refuses, and this machine."""
 
 from __future__ import annotations
 
+import functools
 import json
 import socket
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ehss_rt.config import load_config
 from ehss_rt.doctor import FAIL, NA, OK, WARN, Host, doctor
@@ -141,13 +146,16 @@ def serial_tree(root: Path, latency_ms: int) -> Path:
                          [(16, 1000.0, FAIL), (16, 50.0, WARN), (1, 1000.0, OK)])
 def test_ftdi_latency_timer(tmp_path: Path, latency_ms: int, rate_hz: float, verdict: str
                             ) -> None:
-    port = "/dev/serial/by-id/usb-FTDI_FT232R_USB_UART_A10K1234-if00-port0"
+    # The port is a real path (here a file in the tree standing for the device node); the
+    # kernel's files about it are read under the root.
+    port = str(tmp_path / "dev/serial/by-id/usb-FTDI_FT232R_USB_UART_A10K1234-if00-port0")
     cfg = load_config("rig-serial.toml", [f'sensor.port="{port}"', f'valve.serial.port="{port}"',
                                           f"loop.rate_hz={rate_hz}"])
     out = doctor(cfg, Host(serial_tree(tmp_path, latency_ms)), probe=False)
     assert find(out, "serial port")["verdict"] == OK  # one row: both roles share the port
     assert sum(c["what"].startswith("serial port") for c in out["checks"]) == 1
-    timer = find(out, "latency timer of ttyUSB0")  # found through the by-id link
+    timer = find(out, "latency timer of")
+    assert timer["what"].endswith("/dev/ttyUSB0")  # found through the by-id link
     assert timer["verdict"] == verdict
     if verdict != OK:
         assert 'ATTR{latency_timer}="1"' in timer["fix"]
@@ -156,6 +164,7 @@ def test_ftdi_latency_timer(tmp_path: Path, latency_ms: int, rate_hz: float, ver
 def test_missing_serial_port_fails(tmp_path: Path) -> None:
     cfg = load_config("rig-serial.toml")
     out = doctor(cfg, Host(tree(tmp_path, {})), probe=False)
+    assert not Path("/dev/ttyUSB0").exists()  # this machine has no such adapter
     assert find(out, "serial port /dev/ttyUSB0")["verdict"] == FAIL
 
 
@@ -199,9 +208,12 @@ def test_modbus_reads_every_register_and_writes_nothing(tmp_path: Path) -> None:
     rows = [c for c in out["checks"] if c["what"].startswith("Modbus")]
     found = {c["what"].split(": ", 1)[1]: c for c in rows}
     assert all(c["verdict"] == OK for c in rows), rows
-    assert found["position, input register 0"]["found"] == "answered: [13824]"
-    assert found["valve reference (AO), holding register 0"]["found"] == "answered: [1234]"
-    assert found["valve monitor, input register 1"]["found"] == "answered: [1234]"
+    # The config's scaling: 0..27648 counts = 0..0.3 m; -32767..32767 = -10..+10 V
+    assert found["position, input register 0"]["found"] == "answered: [13824] = 0.1500 m"
+    ao_v = 1234 / 32767 * 10.0  # 0.377 V
+    assert found["valve reference (AO), holding register 0"]["found"] == (
+        f"answered: [1234] = {ao_v:+.3f} V")
+    assert found["valve monitor, input register 1"]["found"] == f"answered: [1234] = {ao_v:+.3f} V"
     assert {"valve enable, coil 0", "valve fault, discrete input 0",
             "valve estop, discrete input 1"} <= set(found)
     assert coupler.writes == []  # nothing enabled, centred or armed
@@ -250,3 +262,71 @@ def test_this_machine(cli) -> None:
     model = find(out, "kernel preemption")["found"].split()[0]
     assert model in version or Path("/sys/kernel/realtime").exists()
     assert proc.returncode == (0 if out["ok"] else 1)
+
+
+@pytest.mark.parametrize(("config", "io_rows"), [
+    # the server's pty is the port: present, no latency timer; then the map over RTU
+    ("hil-modbus-rtu.toml", ["serial port", "latency timer", "Modbus RTU"]),
+    ("hil-serial.toml", ["serial port", "latency timer"]),
+    # SLCAN: the adapter (here the server's pty) holds the bus state, not the kernel
+    ("hil-can.toml", ["serial port", "latency timer", "CAN slcan"]),
+])
+def test_cli_doctor_on_the_other_hil_configs(cli, tmp_path: Path, config: str,
+                                             io_rows: list[str]) -> None:
+    rt_rig_pc(tmp_path / "root")
+    out = json.loads(cli("doctor", config, "--root", "root", "--latency-s", "0",
+                         "--json").stdout)
+    for prefix in io_rows:
+        rows = [c for c in out["checks"] if c["what"].startswith(prefix)]
+        assert rows, prefix
+        want = NA if prefix == "CAN slcan" else OK
+        assert all(c["verdict"] == want for c in rows), rows
+
+
+KERNEL_FILES = ("/proc/version", "/proc/cmdline", "/sys/kernel/realtime",
+                "/sys/devices/system/cpu/isolated", "/sys/devices/system/cpu/nohz_full",
+                "/sys/devices/system/cpu/online",
+                "/sys/devices/system/cpu/cpu1/cpufreq/scaling_governor",
+                "/sys/devices/system/cpu/smt/active",
+                "/sys/kernel/mm/transparent_hugepage/enabled",
+                "/proc/sys/kernel/sched_rt_runtime_us", "/proc/sys/kernel/sched_rt_period_us",
+                "/proc/swaps", "/proc/self/status", "/proc/self/limits",
+                "/sys/bus/usb-serial/devices/ttyUSB0/latency_timer",
+                "/sys/class/net/can0/operstate", "/ip-link/can0")
+
+
+@functools.cache
+def _fuzz_configs(port: str) -> tuple[dict[str, Any], ...]:
+    return (load_config("rig-can.toml", ["sensor.bitrate=500000"]),
+            load_config("rig-serial.toml", [f'sensor.port="{port}"',
+                                            f'valve.serial.port="{port}"']))
+
+
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.dictionaries(st.sampled_from(KERNEL_FILES),
+                       st.text(st.characters(codec="utf-8"), max_size=80)
+                       | st.from_regex(r"\A[0-9,\- ]{0,20}\Z")))
+def test_damaged_kernel_files_never_crash_the_doctor(tmp_path: Path, files: dict[str, str]
+                                                     ) -> None:
+    port = tmp_path / "ttyUSB0"  # the device; its latency timer is in the fuzzed tree
+    port.touch()
+    with tempfile.TemporaryDirectory(dir=tmp_path) as root:
+        tree(Path(root), files)
+        for cfg in _fuzz_configs(str(port)):
+            out = doctor(cfg, Host(root), probe=False)
+            assert {c["verdict"] for c in out["checks"]} <= {OK, WARN, FAIL, NA}
+
+
+def test_a_reader_that_leaves_is_not_an_error(tmp_path: Path) -> None:
+    """`ehss-rt doctor | head`: stdout closed before the table is written; the exit code is
+    still the verdict (a FAIL on the stock desktop: its user has no real-time rights)."""
+    stock_desktop(tmp_path / "root")
+    proc = subprocess.Popen([sys.executable, "-m", "ehss_rt.cli", "doctor", "--root",
+                             str(tmp_path / "root"), "--latency-s", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=tmp_path)
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1, err
+    assert "Traceback" not in err
