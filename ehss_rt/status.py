@@ -19,30 +19,15 @@ import numpy as np
 
 
 def start_status_process(args: Any, cfg: dict[str, Any]) -> subprocess.Popen[bytes] | None:
+    """Started before the loop pins itself: told the loop's CPU, it keeps off it."""
+    from ehss_rt.core import sidecar
+
     path = args.record or cfg["record"]["path"]
     if not path:
         return None
-    proc = subprocess.Popen([sys.executable, "-m", "ehss_rt.status", str(path),
-                             "--hz", str(cfg["loop"]["status_hz"]), "--parent",
-                             str(os.getpid())])
-    pin_away(proc.pid, cfg["loop"]["cpu"])
-    return proc
-
-
-def pin_away(pid: int, loop_cpu: int) -> bool:
-    """Keep process ``pid`` off the loop's CPU (its numpy reads and terminal writes would
-    delay the loop's wake-ups); True when the mask was set. Started before the loop pins
-    itself, the child inherited every CPU."""
-    from ehss_rt.core.rt import cpus_away_from
-
-    others = cpus_away_from(loop_cpu)
-    if others is None:
-        return False
-    try:
-        os.sched_setaffinity(pid, others)
-    except OSError:  # the child has already gone, or a cpuset forbids it: harmless
-        return False
-    return True
+    return sidecar.start([sys.executable, "-m", "ehss_rt.status", str(path),
+                          "--hz", str(cfg["loop"]["status_hz"]), "--parent", str(os.getpid())],
+                         loop_cpu=cfg["loop"]["cpu"])
 
 
 def _header(path: str) -> dict[str, Any] | None:

@@ -20,13 +20,13 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from ehss_rt.core import sidecar
 from ehss_rt.schema import ConfigError
 
-TOKEN_ENV = "EHSS_RT_CONSOLE_TOKEN"
+TOKEN_ENV = sidecar.CONSOLE_TOKEN_ENV
 DEFAULT_STREAM_HZ = 100.0
 _START_TIMEOUT_S = 30.0
 
@@ -108,15 +108,11 @@ class ConsoleProcess:
         self.url = ""
 
     def start(self) -> str:
-        env = dict(os.environ)
-        env.pop(TOKEN_ENV, None)  # the secret goes down the pipe, not through the environment
-        root = Path(__file__).resolve().parent.parent.parent
-        if not {"site-packages", "dist-packages"}.intersection(root.parts):
-            env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH"))
-                                                if p)
-        self.proc = subprocess.Popen(
+        # Started from the set-up loop: off its CPU, not real-time. The secret goes down the
+        # pipe, not through the environment (sidecar drops TOKEN_ENV).
+        self.proc = sidecar.start(
             [sys.executable, "-m", "ehss_rt.console.server", "--ppid", str(os.getpid())],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, start_new_session=True)
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, start_new_session=True)
         assert self.proc.stdin is not None and self.proc.stdout is not None
         o = self.options
         spec = {**self.spec, "host": o.host, "port": o.port, "http": o.http, "token": o.token,

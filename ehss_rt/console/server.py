@@ -501,20 +501,6 @@ def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _demote() -> None:
-    """Started from a SCHED_FIFO loop, the console must not compete with it: SCHED_OTHER,
-    and off the loop's CPU when it is pinned to one."""
-    try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        inherited = os.sched_getaffinity(0)
-        others = set(range(os.cpu_count() or 1)) - inherited
-        if others:
-            os.sched_setaffinity(0, others)
-    except (OSError, AttributeError):
-        pass
-
-
 async def serve(spec: dict[str, Any], ppid: int) -> int:
     console = Console(spec)
     loop = asyncio.get_running_loop()
@@ -565,7 +551,6 @@ async def serve(spec: dict[str, Any], ppid: int) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _demote()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the loop's to act on
     p = argparse.ArgumentParser(prog="python -m ehss_rt.console.server")
     p.add_argument("--ppid", type=int, required=True)

@@ -71,6 +71,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from ehss_rt.core import sidecar
 from ehss_rt.core.recorder_writer import (
     CONTROL_BYTES,
     FLUSH_INTERVAL_S,
@@ -411,21 +412,15 @@ class Recorder:
             shm.buf[start:end] = zeros[:end - start]
         self._ctrl = shm.buf[:CONTROL_BYTES].cast("Q")
         self._ring = shm.buf[RING_OFFSET:size]
-        env = dict(os.environ)
-        root = Path(__file__).resolve().parent.parent
-        if not {"site-packages", "dist-packages"}.intersection(root.parts):
-            # A checkout that may not be installed: make -m find it. Never for an installed
-            # package: PYTHONPATH goes before the stdlib, and site-packages there could
-            # shadow stdlib modules with old backports.
-            env["PYTHONPATH"] = os.pathsep.join(
-                p for p in (str(root), env.get("PYTHONPATH")) if p)
-        self._proc = subprocess.Popen(
+        # Opened after the loop has pinned itself and gone real-time: the writer goes off
+        # its CPU and out of the real-time class (the one side-process policy).
+        self._proc = sidecar.start(
             [sys.executable, "-m", "ehss_rt.core.recorder_writer", "--shm", name,
              "--path", os.path.abspath(self.path), "--slots", str(self.nslots),
              "--row-bytes", str(self.row_bytes), "--ppid", str(os.getpid()),
              "--flush-interval", str(FLUSH_INTERVAL_S),
              "--fsync-interval", str(self.fsync_interval_s)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             # Own session: a Ctrl-C or SIGHUP aimed at the controller's terminal must not
             # kill the writer before its final drain.
             start_new_session=True)

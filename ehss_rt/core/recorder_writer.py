@@ -52,50 +52,6 @@ def _on_sigterm(signum: int, frame: object) -> None:
     _stop_requested = True  # acted on at the next poll timeout: drain first, then exit
 
 
-def _parse_cpulist(text: str) -> set[int]:
-    cpus: set[int] = set()
-    for part in text.strip().split(","):
-        if not part:
-            continue
-        lo, _, hi = part.partition("-")
-        cpus.update(range(int(lo), int(hi or lo) + 1))
-    return cpus
-
-
-def _demote() -> None:
-    """Get out of the real-time loop's way.
-
-    The recorder is opened after the controller has switched itself to SCHED_FIFO and pinned
-    itself to its CPU, and exec keeps both: a FIFO writer on the loop's CPU would delay the
-    loop's wake-ups by its whole write. So a writer born real-time drops to SCHED_OTHER
-    (the loop then always preempts it, and it still competes fairly with background work, so
-    it keeps up). A writer born SCHED_OTHER means the loop has no real-time priority either;
-    it goes to SCHED_IDLE, which never preempts a normal task when it wakes and only risks
-    falling behind if every CPU stays busy for longer than the ring lasts (20 s). Then move
-    to CPUs the producer is not pinned to (avoiding isolated ones), if there are any.
-    """
-    try:
-        policy = os.sched_getscheduler(0)
-        if policy in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        elif policy != os.SCHED_IDLE:
-            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (OSError, AttributeError):
-        pass
-    try:
-        inherited = os.sched_getaffinity(0)
-        others = set(range(os.cpu_count() or 1)) - inherited
-        try:
-            with open("/sys/devices/system/cpu/isolated") as f:
-                others -= _parse_cpulist(f.read())
-        except (OSError, ValueError):
-            pass
-        if others:
-            os.sched_setaffinity(0, others)
-    except (OSError, AttributeError):
-        pass  # e.g. a cpuset cgroup forbids the other CPUs: staying put is still correct
-
-
 def attach_and_unlink(name: str) -> shared_memory.SharedMemory:
     """Map an existing block and remove its name, without involving a resource tracker.
 
@@ -203,7 +159,6 @@ def run(shm_name: str, path: str, nslots: int, row_bytes: int, ppid: int,
 
 
 def main(argv: list[str] | None = None) -> int:
-    _demote()
     # The writer lives in its own session, but a Ctrl-C aimed at the controller must still
     # never cut its final drain short.
     signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -73,7 +73,9 @@ def setup(priority: int, cpu: int, lock_memory: bool, gc_freeze: bool,
     if priority > 0:
         try:
             status._saved["policy"] = (os.sched_getscheduler(0), os.sched_getparam(0))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            # Reset on fork: a side process is never born real-time (core.sidecar).
+            os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                                  os.sched_param(priority))
             status.steps["sched_fifo"] = f"ok (priority {priority})"
         except (OSError, AttributeError) as exc:
             status.steps["sched_fifo"] = f"not obtained: {exc}"
@@ -128,19 +130,6 @@ def restore(status: RtStatus) -> None:
             pass
     if "dma_fd" in saved:
         os.close(saved.pop("dma_fd"))
-
-
-def cpus_away_from(cpu: int) -> set[int] | None:
-    """The CPUs a side process (recorder writer, status line) should run on when the loop is
-    pinned to ``cpu``: every CPU this process may use but that one; None when there is no
-    such set (not pinned, or a single CPU)."""
-    if cpu < 0:
-        return None
-    try:
-        others = set(os.sched_getaffinity(0)) - {cpu}
-    except (OSError, AttributeError):
-        return None
-    return others or None
 
 
 class RealClock:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 import select
 import signal
 import subprocess
@@ -18,6 +17,7 @@ import time
 from typing import Any
 
 from ehss_rt.config import ConfigError
+from ehss_rt.core import sidecar
 from ehss_rt.log import get_logger
 
 PLACEHOLDER = "@hil"
@@ -53,7 +53,9 @@ def start_server(cfg: dict[str, Any], extra: list[str] | None = None
     hil = cfg["hil"]
     cmd = [sys.executable, "-m", "ehss_rt.cli", "plant-server", "--protocol", hil["server"],
            cfg["_source"], *[str(a) for a in hil["args"]], *(extra or [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=dict(os.environ))
+    # Started before the loop pins itself: off the loop's CPU; the server may then raise its
+    # own priority (it stands in for an I/O module).
+    proc = sidecar.start(cmd, loop_cpu=cfg["loop"]["cpu"], stdout=subprocess.PIPE, text=True)
     deadline = time.monotonic() + hil["ready_timeout_s"]
     assert proc.stdout is not None
     line = ""

@@ -5,18 +5,16 @@ from __future__ import annotations
 
 import os
 import struct
-import subprocess
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
 
 from ehss_rt.config import load_config
-from ehss_rt.core import rt
+from ehss_rt.core import rt, sidecar
 from ehss_rt.core.recorder import Recorder
 from ehss_rt.runner import run
-from ehss_rt.status import pin_away, start_status_process
+from ehss_rt.status import start_status_process
 
 DEVICE = "/dev/cpu_dma_latency"
 # A loaded machine's overruns must not end these runs before the probe has looked.
@@ -131,27 +129,12 @@ def test_the_real_device_reads_back_zero_while_held():
 # -- side processes off the loop's CPU ----------------------------------------------------
 
 
-def test_cpus_away_from():
+def test_side_cpus():
     mine = os.sched_getaffinity(0)
-    assert rt.cpus_away_from(-1) is None
+    assert sidecar.side_cpus(-1) is None
     cpu = min(mine)
     expected = set(mine) - {cpu}
-    assert rt.cpus_away_from(cpu) == (expected or None)
-
-
-@TWO_CPUS
-def test_pin_away_sets_the_childs_mask():
-    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    try:
-        loop_cpu = min(os.sched_getaffinity(0))
-        assert pin_away(child.pid, loop_cpu)
-        mask = os.sched_getaffinity(child.pid)
-        assert loop_cpu not in mask and mask == os.sched_getaffinity(0) - {loop_cpu}
-        assert not pin_away(child.pid, -1)  # loop not pinned: the child keeps its mask
-        assert os.sched_getaffinity(child.pid) == mask
-    finally:
-        child.kill()
-        child.wait()
+    assert sidecar.side_cpus(cpu) == (expected or None)
 
 
 @TWO_CPUS
