@@ -40,7 +40,9 @@ def _policy(pid: int) -> int:
 
 def _environ(pid: int) -> dict[str, str]:
     raw = Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
-    return dict(e.decode().partition("=")[::2] for e in raw if e)
+    env = dict(e.decode().partition("=")[::2] for e in raw if e)
+    assert "PATH" in env, env  # read after the exec (during it /proc shows nothing)
+    return env
 
 
 def _can_fifo() -> bool:
@@ -57,12 +59,13 @@ def _can_fifo() -> bool:
 # through the helper and prints its pid.
 LOOP = """
 import os, sys
+UP = "import sys; print('up', flush=True); sys.stdin.read()"
 from ehss_rt.core import rt, sidecar
 cpu = int(sys.argv[1])
 status = rt.setup(int(sys.argv[2]), cpu, False, False)
 keep = sys.argv[3:]
-child = sidecar.start([sys.executable, "-c", "import sys; sys.stdin.read()"], keep_env=keep,
-                      stdin=-1)
+child = sidecar.start([sys.executable, "-c", UP], keep_env=keep, stdin=-1, stdout=-1)
+child.stdout.readline()  # past its exec: /proc shows its own environment from now on
 print(child.pid, flush=True)
 sys.stdin.read()
 child.stdin.close()
@@ -113,9 +116,11 @@ def test_the_secret_reaches_a_child_that_asks_for_it():
 
 
 def test_an_unpinned_loop_leaves_the_childs_mask_alone():
-    child = sidecar.start([sys.executable, "-c", "import sys; sys.stdin.read()"], loop_cpu=-1,
-                          stdin=subprocess.PIPE)
+    child = sidecar.start([sys.executable, "-c", "import sys; print(); sys.stdin.read()"],
+                          loop_cpu=-1, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
     try:
+        assert child.stdout is not None
+        child.stdout.readline()
         assert _cpus(child.pid) == os.sched_getaffinity(0)
         assert _policy(child.pid) == os.sched_getscheduler(0)
     finally:
