@@ -156,6 +156,267 @@ def _guarded_drivers(*objs: Any) -> list[Any]:
     return seen
 
 
+@dataclass
+class RunOptions:
+    """What a caller adds to the config (see :func:`run`)."""
+
+    record_path: str | Path | None = None
+    dry_run: bool = False
+    work_injector: Any = None
+    wrap_drivers: Any = None
+    controller: Any = None
+    stop_baseline: int = 0
+    console: Any = None
+    header_extra: dict[str, Any] | None = None
+
+
+class Run:
+    """One run as lifecycle stages, in the spirit of ros2_control's: :meth:`configure`
+    builds and validates everything and opens nothing; :meth:`activate` opens the drivers,
+    starts the side processes and takes the real-time resources (releasing what it took if
+    it fails); :meth:`execute` runs the loop; :meth:`deactivate` makes the valve safe,
+    flushes the recording and releases everything (idempotent); :meth:`summarise` says what
+    happened. The valve ends safe on every path out of :meth:`activate` and
+    :meth:`deactivate`."""
+
+    stats: LoopStats
+    rows: int
+
+    def __init__(self, cfg: dict[str, Any], options: RunOptions) -> None:
+        self.cfg, self.options = cfg, options
+        self.rt_status = rt.RtStatus()
+        self.recorder: Any = None
+        self.live: Any = None
+        self._stack: ExitStack | None = None
+
+    @classmethod
+    def configure(cls, cfg: dict[str, Any], options: RunOptions | None = None) -> Run:
+        """Every object of the run, validated; a bad config raises ConfigError here, before
+        anything is opened (drivers are built, not entered)."""
+        self = cls(cfg, options or RunOptions())
+        opts, loop_cfg = self.options, cfg["loop"]
+        dt_s = 1.0 / loop_cfg["rate_hz"]
+        self.limit = command_limit(cfg)
+        self.controller_cfg = _resolve_controller_cfg(cfg, opts.controller)
+        b0_refused = self.controller_cfg is None
+        controller_cfg = self.controller_cfg or cfg["controller"]
+        from ehss_rt.control import make_controller
+
+        try:
+            controller = opts.controller
+            if controller is None:
+                controller = make_controller(controller_cfg, dt_s, self.limit.u_max_v)
+            self.reference = make_reference(cfg["reference"], cfg.get("_base_dir", ""))
+        except ValueError as exc:  # a value the schema admits but the law or profile refuses
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        self.controller = controller
+        # Only a driver's validation (ConfigError) is the user's mistake; anything else is a
+        # bug or a device problem and must not look like one (docs/safety-contract.md).
+        try:
+            sensor, valve = make_drivers(cfg)
+        except ConfigError:
+            raise
+        except Exception as exc:
+            raise _setup_failed("building the drivers", exc) from exc
+        if b0_refused:
+            raise ConfigError(
+                f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} "
+                "is hardware: run `ehss-rt identify CONFIG` on the rig and set "
+                f"controller.do.b0 from its result (or {B0_FROM_PLANT_FILE!r} with "
+                "plant.parameters = the file it wrote)")
+        if opts.wrap_drivers is not None:
+            sensor, valve = opts.wrap_drivers(sensor, valve)
+        self.sensor, self.valve = sensor, valve
+        self.supervisor = Supervisor({**cfg["safety"], "u_max_v": self.limit.u_max_v,
+                                      "slew_v_per_s": self.limit.slew_v_per_s}, dt_s, valve,
+                                     hold_valve=opts.dry_run)
+        bind = getattr(controller, "bind_supervisor", None)
+        if bind is not None:
+            bind(self.supervisor)
+        clock = rt.VirtualClock() if loop_cfg["clock"] == "virtual" else rt.RealClock(
+            int(loop_cfg["spin_us"] * 1000))
+        self.path: Path | None = None
+        if cfg["record"]["enabled"]:
+            self.path = Path(opts.record_path or cfg["record"]["path"]
+                             or default_recording_path(cfg))
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # a directory, not a resource
+        self.loop = Loop(
+            clock=clock, sensor=sensor, valve=valve, controller=controller,
+            reference=self.reference, supervisor=self.supervisor, recorder=None,
+            rate_hz=loop_cfg["rate_hz"], duration_s=loop_cfg["duration_s"],
+            relative_reference=cfg["reference"]["relative"],
+            overrun_startup_cycles=loop_cfg["overrun_startup_cycles"],
+            overrun_max_consecutive=loop_cfg["overrun_max_consecutive"],
+            overrun_max_total=loop_cfg["overrun_max_total"],
+            work_injector=opts.work_injector, stop=STOP, stop_baseline=opts.stop_baseline)
+        if opts.console is not None and self.path is None:
+            raise ConfigError("--console/--stream need the recording (record.enabled = true): "
+                              "the console watches the loop through it")
+        self.controller_cfg = controller_cfg
+        self.header: dict[str, Any] = {
+            "config": public(cfg), "versions": package_versions(), "dry_run": opts.dry_run,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
+            "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
+            "controller_resolved": controller_cfg, "command_limit": self.limit.as_dict(),
+            **(opts.header_extra or {}),
+        }
+        return self
+
+    def activate(self) -> None:
+        """Open the drivers, take the real-time resources, open the recording and start the
+        console. If any step fails, everything taken so far is released (the valve made safe
+        first) and the error propagates."""
+        with ExitStack() as stack:
+            self._take(stack)
+            self._stack = stack.pop_all()  # held until deactivate()
+
+    def _take(self, stack: ExitStack) -> None:
+        cfg, loop_cfg, opts = self.cfg, self.cfg["loop"], self.options
+        try:
+            stack.enter_context(self.sensor)
+            if self.valve is not self.sensor:
+                stack.enter_context(self.valve)
+        except ConfigError:  # a setting only the opened hardware can refuse
+            raise
+        except Exception as exc:
+            raise _setup_failed("opening the drivers", exc) from exc
+        # Whatever happens from here on, the valve ends safe (registered last: runs first);
+        # through the supervisor, so that a refusal is noted for the summary.
+        stack.callback(self.supervisor.make_valve_safe)
+        if signal.getsignal(signal.SIGTERM) is not STOP:  # the CLI installs it at its start
+            old_handlers = install_stop_handlers()
+            stack.callback(lambda: [signal.signal(s, h) for s, h in old_handlers.items()])
+        if loop_cfg["clock"] == "real":
+            self.rt_status = rt.setup(loop_cfg["priority"], loop_cfg["cpu"],
+                                      loop_cfg["mlockall"], loop_cfg["gc_freeze"],
+                                      loop_cfg["cpu_dma_latency"])
+        else:
+            self.rt_status = rt.setup(0, -1, False, loop_cfg["gc_freeze"])
+        stack.callback(rt.restore, self.rt_status)
+        self.header["rt_status"] = self.rt_status.as_dict()
+        log.info("run.start", config=cfg.get("_source"), clock=loop_cfg["clock"],
+                 rate_hz=loop_cfg["rate_hz"], controller=self.controller_cfg["kind"],
+                 sensor=cfg["sensor"]["driver"], valve=cfg["valve"]["driver"],
+                 dry_run=opts.dry_run, recording=str(self.path) if self.path else None,
+                 **self.rt_status.as_dict())
+        if self.path is not None:
+            from ehss_rt.core.recorder import Recorder
+
+            self.recorder = Recorder(self.path, COLUMNS, self.header,
+                                     rate_hz=loop_cfg["rate_hz"], overwrite=True)
+        else:  # no file, but the metrics still need the run
+            from ehss_rt.metrics import MetricsTrace
+
+            self.recorder = MetricsTrace(self.loop.n_cycles)
+        self.recorder.open()
+        self.loop.recorder = self.recorder
+        if opts.console is not None:
+            from ehss_rt.console.live import LiveTuning
+
+            try:
+                self.live = LiveTuning(cfg, self.controller_cfg, self.controller,
+                                       self.reference, self.supervisor, self.loop)
+                stack.callback(self.live.stop)
+                self.live.start(opts.console, self.path, opts.dry_run)
+            except BaseException:
+                self.recorder.close()  # nothing ran: the recording is only its header
+                raise
+
+    def execute(self) -> LoopStats:
+        """The loop, from its first cycle to its last."""
+        self.stats = self.loop.run()
+        return self.stats
+
+    def deactivate(self) -> int:
+        """Valve safe, recording flushed and closed, console stopped, real-time resources
+        and drivers released, in that order; the rows recorded. Idempotent."""
+        stack, self._stack = self._stack, None
+        if stack is None:
+            return getattr(self, "rows", 0)
+        with stack:
+            try:
+                self.supervisor.make_valve_safe()
+            finally:  # nothing recorded is lost, whatever safe() did
+                self.rows = self.recorder.close()
+                if self.live is not None:
+                    self.live.autosave(self.path)
+        return self.rows
+
+    def summarise(self) -> RunResult:
+        """What happened, logged and returned: trips, driver errors, the valve's last word,
+        the metrics of a run kept in memory."""
+        sup, valve, stats, dry_run = self.supervisor, self.valve, self.stats, self.options.dry_run
+        if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
+            # The safe() that close() made, after the supervisor's last one.
+            sup.valve_unsafe_reason = getattr(valve, "safe_reason", None) or "safe() in close()"
+        driver_errors = []
+        for obj in _guarded_drivers(self.sensor, valve):
+            exc = getattr(obj, "last_exception", None)
+            if exc is not None:
+                reason = obj.last_exception_reason
+                driver_errors.append(reason)
+                log.error("driver.raised", driver=type(obj).__qualname__, reason=reason,
+                          exc_info=exc)
+        if sup.trip is not None and not dry_run:
+            log.warning("trip", kind=sup.trip.kind, detail=sup.trip.detail,
+                        cycle=sup.trip.cycle, t_s=sup.trip.t_s,
+                        valve_safe_confirmed=sup.trip.valve_safe_confirmed, **sup.trip.values)
+        if sup.valve_unsafe_reason is not None:
+            log.warning("valve.not_confirmed_safe", reason=sup.valve_unsafe_reason,
+                        action="use the hardware e-stop")
+        metrics = trace = None
+        if self.path is None:
+            from ehss_rt.report import metrics_from_columns
+
+            trace = self.recorder.columns()
+            metrics = metrics_from_columns(trace, self.cfg["loop"]["rate_hz"])
+        log.info("run.end", cycles=stats.cycles, skipped=stats.skipped,
+                 overruns=stats.overruns, rows_recorded=self.rows, wall_s=round(stats.wall_s, 3))
+        return RunResult(
+            stats=stats, trip=sup.trip.as_dict() if sup.trip and not dry_run else None,
+            would_trip=[dict(t.as_dict(), count=sup.would_trip_count[k])
+                        for k, t in sup.would_trip.items()],
+            rt_status=self.rt_status.as_dict(),
+            recording=str(self.path) if self.path else None,
+            cycles_planned=self.loop.n_cycles, periods_elapsed=self.loop.periods_elapsed,
+            rows_recorded=self.rows, header=self.header, dry_run=dry_run,
+            stopped_by_operator=STOP.count > self.options.stop_baseline,
+            valve_safe_confirmed=sup.valve_unsafe_reason is None,
+            valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors,
+            metrics=metrics, trace=trace)
+
+
+def _resolve_controller_cfg(cfg: dict[str, Any], controller: Any) -> dict[str, Any] | None:
+    """The controller section with b0 filled in where the config leaves it to the plant
+    model; None when it would have to come from the model but the sensor is hardware (the
+    configured plant model is not the rig: refused once the drivers have checked their own
+    settings, before anything opens)."""
+    controller_cfg = cfg["controller"]
+    if controller is not None or controller_cfg["kind"] != "sta_do":
+        return controller_cfg
+    plant_cfg = {**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")}
+    b0 = controller_cfg["do"]["b0"]
+    if b0 == B0_FROM_PLANT_FILE:
+        from ehss_rt.plant import b0_from_plant_file
+
+        b0 = b0_from_plant_file(plant_cfg)
+    elif b0 is None:
+        if cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]:
+            return None
+        from ehss_rt.plant import identify_input_gain
+
+        try:
+            b0 = identify_input_gain(plant_cfg)
+        except ValueError as exc:
+            raise ConfigError(str(exc).splitlines()[0]) from None
+        if not b0 > 0.0:  # e.g. the one-way force of Eq. 9: both steps move the load out
+            raise ConfigError(f"controller.do.b0: the open-loop test on the configured plant "
+                              f"gives {b0:.3g} m/s/V, no gain both ways; set controller.do.b0")
+    else:
+        return controller_cfg
+    return {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0}}
+
+
 def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: bool = False,
         work_injector: Any = None, wrap_drivers: Any = None,
         controller: Any = None, stop_baseline: int = 0, console: Any = None,
@@ -167,189 +428,16 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
     ``header_extra`` goes into the recording's header. Operator stops counted before
     ``stop_baseline`` belong to an earlier run in this process (the fault matrix).
     ``console`` (:class:`ehss_rt.console.ConsoleOptions`) starts the live console beside it."""
-    from ehss_rt.control import make_controller
-
-    loop_cfg = cfg["loop"]
-    dt_s = 1.0 / loop_cfg["rate_hz"]
-    limit = command_limit(cfg)
-    controller_cfg = cfg["controller"]
-    plant_cfg = {**cfg["plant"], "_base_dir": cfg.get("_base_dir", "")}
-    if (controller is None and controller_cfg["kind"] == "sta_do"
-            and controller_cfg["do"]["b0"] == B0_FROM_PLANT_FILE):
-        from ehss_rt.plant import b0_from_plant_file
-
-        b0_file = b0_from_plant_file(plant_cfg)
-        controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0_file}}
-    needs_b0 = controller is None and controller_cfg["kind"] == "sta_do" and (
-        controller_cfg["do"]["b0"] is None)
-    # On hardware the configured plant model is not the rig: never take b0 from it (refused
-    # once the drivers have checked their own settings, before anything opens).
-    b0_refused = needs_b0 and cfg["sensor"]["driver"] != "sim" and not cfg["hil"]["server"]
-    if needs_b0 and not b0_refused:
-        from ehss_rt.plant import identify_input_gain
-
-        try:
-            b0 = identify_input_gain(plant_cfg)
-        except ValueError as exc:
-            raise ConfigError(str(exc).splitlines()[0]) from None
-        if not b0 > 0.0:  # e.g. the one-way force of Eq. 9: both steps move the load out
-            raise ConfigError(f"controller.do.b0: the open-loop test on the configured plant "
-                              f"gives {b0:.3g} m/s/V, no gain both ways; set controller.do.b0")
-        controller_cfg = {**controller_cfg, "do": {**controller_cfg["do"], "b0": b0}}
+    stages = Run.configure(cfg, RunOptions(
+        record_path=record_path, dry_run=dry_run, work_injector=work_injector,
+        wrap_drivers=wrap_drivers, controller=controller, stop_baseline=stop_baseline,
+        console=console, header_extra=header_extra))
+    stages.activate()
     try:
-        if controller is None:
-            controller = make_controller(controller_cfg, dt_s, limit.u_max_v)
-        reference = make_reference(cfg["reference"], cfg.get("_base_dir", ""))
-    except ValueError as exc:  # a value the schema admits but the law or profile refuses
-        raise ConfigError(str(exc).splitlines()[0]) from None
-    # Only a driver's validation (ConfigError) is the user's mistake; anything else is a bug
-    # or a device problem and must not look like one (docs/safety-contract.md, exit codes).
-    try:
-        sensor, valve = make_drivers(cfg)
-    except ConfigError:
-        raise
-    except Exception as exc:
-        raise _setup_failed("building the drivers", exc) from exc
-    if b0_refused:
-        raise ConfigError(
-            f"controller.do.b0 is not set and sensor.driver = {cfg['sensor']['driver']!r} is "
-            "hardware: run `ehss-rt identify CONFIG` on the rig and set controller.do.b0 from "
-            f"its result (or {B0_FROM_PLANT_FILE!r} with plant.parameters = the file it wrote)")
-    if wrap_drivers is not None:
-        sensor, valve = wrap_drivers(sensor, valve)
-    supervisor = Supervisor({**cfg["safety"], "u_max_v": limit.u_max_v,
-                             "slew_v_per_s": limit.slew_v_per_s}, dt_s, valve,
-                            hold_valve=dry_run)
-    bind = getattr(controller, "bind_supervisor", None)
-    if bind is not None:
-        bind(supervisor)
-    clock = rt.VirtualClock() if loop_cfg["clock"] == "virtual" else rt.RealClock(
-        int(loop_cfg["spin_us"] * 1000))
-
-    recorder: Any
-    path: Path | None = None
-    if cfg["record"]["enabled"]:
-        from ehss_rt.core.recorder import Recorder
-
-        path = Path(record_path or cfg["record"]["path"] or default_recording_path(cfg))
-        path.parent.mkdir(parents=True, exist_ok=True)
-    else:
-        from ehss_rt.metrics import MetricsTrace
-
-    loop = Loop(clock=clock, sensor=sensor, valve=valve, controller=controller,
-                reference=reference, supervisor=supervisor, recorder=None,
-                rate_hz=loop_cfg["rate_hz"], duration_s=loop_cfg["duration_s"],
-                relative_reference=cfg["reference"]["relative"],
-                overrun_startup_cycles=loop_cfg["overrun_startup_cycles"],
-                overrun_max_consecutive=loop_cfg["overrun_max_consecutive"],
-                overrun_max_total=loop_cfg["overrun_max_total"], work_injector=work_injector,
-                stop=STOP, stop_baseline=stop_baseline)
-
-    if console is not None and path is None:
-        raise ConfigError("--console/--stream need the recording (record.enabled = true): "
-                          "the console watches the loop through it")
-    live = None
-    if console is not None:
-        from ehss_rt.console.live import LiveTuning
-
-        live = LiveTuning(cfg, controller_cfg, controller, reference, supervisor, loop)
-
-    header: dict[str, Any] = {
-        "config": public(cfg), "versions": package_versions(), "dry_run": dry_run,
-        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
-        "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
-        "controller_resolved": controller_cfg, "command_limit": limit.as_dict(),
-        **(header_extra or {}),
-    }
-    rt_status = rt.RtStatus()
-    stats: LoopStats
-    with ExitStack() as stack:
-        try:
-            stack.enter_context(sensor)
-            if valve is not sensor:
-                stack.enter_context(valve)
-        except ConfigError:  # a setting only the opened hardware can refuse
-            raise
-        except Exception as exc:
-            raise _setup_failed("opening the drivers", exc) from exc
-        # Whatever happens from here on, the valve ends safe (registered last: runs first);
-        # through the supervisor, so that a refusal is noted for the summary.
-        stack.callback(supervisor.make_valve_safe)
-        if signal.getsignal(signal.SIGTERM) is not STOP:  # the CLI installs it at its start
-            old_handlers = install_stop_handlers()
-            stack.callback(lambda: [signal.signal(s, h) for s, h in old_handlers.items()])
-        if loop_cfg["clock"] == "real":
-            rt_status = rt.setup(loop_cfg["priority"], loop_cfg["cpu"], loop_cfg["mlockall"],
-                                 loop_cfg["gc_freeze"], loop_cfg["cpu_dma_latency"])
-        else:
-            rt_status = rt.setup(0, -1, False, loop_cfg["gc_freeze"])
-        stack.callback(rt.restore, rt_status)
-        header["rt_status"] = rt_status.as_dict()
-        log.info("run.start", config=cfg.get("_source"), clock=loop_cfg["clock"],
-                 rate_hz=loop_cfg["rate_hz"], controller=controller_cfg["kind"],
-                 sensor=cfg["sensor"]["driver"], valve=cfg["valve"]["driver"], dry_run=dry_run,
-                 recording=str(path) if path else None, **rt_status.as_dict())
-        if path is not None:
-            recorder = Recorder(path, COLUMNS, header, rate_hz=loop_cfg["rate_hz"],
-                                overwrite=True)
-        else:  # no file, but the metrics still need the run
-            recorder = MetricsTrace(loop.n_cycles)
-        recorder.open()
-        loop.recorder = recorder
-        if live is not None:
-            stack.callback(live.stop)
-            try:
-                live.start(console, path, dry_run)  # type: ignore[arg-type]
-            except BaseException:
-                recorder.close()  # nothing ran: the recording is only its header
-                raise
-        try:
-            stats = loop.run()
-        finally:
-            try:
-                supervisor.make_valve_safe()
-            finally:  # nothing recorded is lost, whatever safe() did
-                rows = recorder.close()
-                if live is not None:
-                    live.autosave(path)  # type: ignore[arg-type]
-    sup = supervisor
-    if sup.valve_unsafe_reason is None and not getattr(valve, "safe_confirmed", True):
-        # The safe() that close() made, after the supervisor's last one.
-        sup.valve_unsafe_reason = getattr(valve, "safe_reason", None) or "safe() in close()"
-    driver_errors = []
-    for obj in _guarded_drivers(sensor, valve):
-        exc = getattr(obj, "last_exception", None)
-        if exc is not None:
-            reason = obj.last_exception_reason
-            driver_errors.append(reason)
-            log.error("driver.raised", driver=type(obj).__qualname__, reason=reason,
-                      exc_info=exc)
-    if sup.trip is not None and not dry_run:
-        log.warning("trip", kind=sup.trip.kind, detail=sup.trip.detail, cycle=sup.trip.cycle,
-                    t_s=sup.trip.t_s, valve_safe_confirmed=sup.trip.valve_safe_confirmed,
-                    **sup.trip.values)
-    if sup.valve_unsafe_reason is not None:
-        log.warning("valve.not_confirmed_safe", reason=sup.valve_unsafe_reason,
-                    action="use the hardware e-stop")
-    metrics = trace = None
-    if path is None:
-        from ehss_rt.report import metrics_from_columns
-
-        trace = recorder.columns()
-        metrics = metrics_from_columns(trace, loop_cfg["rate_hz"])
-    log.info("run.end", cycles=stats.cycles, skipped=stats.skipped, overruns=stats.overruns,
-             rows_recorded=rows, wall_s=round(stats.wall_s, 3))
-    return RunResult(
-        stats=stats, trip=sup.trip.as_dict() if sup.trip and not dry_run else None,
-        would_trip=[dict(t.as_dict(), count=sup.would_trip_count[k])
-                    for k, t in sup.would_trip.items()],
-        rt_status=rt_status.as_dict(), recording=str(path) if path else None,
-        cycles_planned=loop.n_cycles, periods_elapsed=loop.periods_elapsed,
-        rows_recorded=rows, header=header, dry_run=dry_run,
-        stopped_by_operator=STOP.count > stop_baseline,
-        valve_safe_confirmed=sup.valve_unsafe_reason is None,
-        valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors,
-        metrics=metrics, trace=trace)
+        stages.execute()
+    finally:
+        stages.deactivate()
+    return stages.summarise()
 
 
 def percentile_from_hist(hist: list[int], q: float, max_value: float | None = None) -> float:
