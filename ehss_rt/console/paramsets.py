@@ -9,53 +9,25 @@ config or is reported as not applicable live.
 from __future__ import annotations
 
 import copy
-import json
-import math
 import tomllib
 from typing import Any
+
+import tomli_w
 
 from ehss_rt.console.tunables import ChangeError, Tunable
 
 
-def _key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else json.dumps(k)
-
-
-def _value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)  # a JSON string is a TOML basic string
-    if isinstance(v, list):
-        return "[" + ", ".join(_value(x) for x in v) + "]"
-    raise TypeError(f"no TOML form for {v!r}")
-
-
 def dumps(tree: dict[str, Any], comment: str = "") -> str:
-    """Nested dicts of TOML values as TOML text; None values (\"derive it\") are left out."""
-    lines = [f"# {line}" for line in comment.splitlines()]
+    """Nested dicts of TOML values as TOML text (tomli-w); None values ("derive it") and the
+    loader's own top-level keys (``_source``, ``_base_dir``) are left out."""
 
-    def table(prefix: str, node: dict[str, Any]) -> None:
-        scalars = [(k, v) for k, v in node.items() if not isinstance(v, dict) and v is not None]
-        subs = [(k, v) for k, v in node.items() if isinstance(v, dict)]
-        if prefix and (scalars or not subs):
-            lines.append("")
-            lines.append(f"[{prefix}]")
-        for k, v in scalars:
-            lines.append(f"{_key(k)} = {_value(v)}")
-        for k, v in subs:
-            table(f"{prefix}.{_key(k)}" if prefix else _key(k), v)
+    def present(node: dict[str, Any]) -> dict[str, Any]:
+        return {k: present(v) if isinstance(v, dict) else v for k, v in node.items()
+                if v is not None}
 
-    table("", {k: v for k, v in tree.items() if not k.startswith("_")})
-    return "\n".join(lines).lstrip("\n") + "\n"
+    head = "".join(f"# {line}\n" for line in comment.splitlines())
+    body = tomli_w.dumps(present({k: v for k, v in tree.items() if not k.startswith("_")}))
+    return head + ("\n" if head and body else "") + body
 
 
 def live_config(config: dict[str, Any], live: dict[str, float]) -> dict[str, Any]:
