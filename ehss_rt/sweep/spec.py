@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.stats import qmc
 
 from ehss_rt.config import ConfigError, load_config, read_toml
 
@@ -382,11 +383,12 @@ def sample(spec: Spec) -> list[dict[str, Any]]:
     if spec.method == "list":
         return [dict(p) for p in spec.listed]
     if spec.method == "lhs":
-        rng = np.random.default_rng(spec.seed)
-        n = spec.samples
-        u = np.empty((n, len(dims)))
-        for j in range(len(dims)):  # one stratum per point in every dimension
-            u[:, j] = (rng.permutation(n) + rng.random(n)) / n
+        # One stratum per point in every dimension, a random offset inside it (scramble).
+        # The generator is passed, not the integer: that is read the same by every SciPy
+        # the pins admit (1.15 renamed ``seed`` to ``rng``). The table for a seed is in
+        # docs/robust-design.md and tests/sweep/test_spec.py.
+        engine = qmc.LatinHypercube(d=len(dims), seed=np.random.default_rng(spec.seed))
+        u = engine.random(spec.samples)
         columns = [d.scale(u[:, j]) for j, d in enumerate(dims)]
         rows = [dict(zip([d.key for d in dims], vals, strict=True))
                 for vals in zip(*columns, strict=True)]

@@ -60,6 +60,31 @@ def test_lhs_is_seeded_and_stratified(tmp_path: Path) -> None:
     assert other.plant_points != load_spec(path).plant_points
 
 
+
+# The documented table (docs/robust-design.md, "Sampling"): scipy.stats.qmc.LatinHypercube,
+# d = 3, fed numpy's default_rng(5), four points in the unit cube. It was the hand-written
+# sampler's table that this one replaced (its points differ; its properties are the same).
+UNIT_SEED_5 = np.array([
+    [0.6492203810938896, 0.06160205463129942, 0.9920405858620924],
+    [0.2448121623919037, 0.7191779016321118, 0.35875171077278023],
+    [0.4667562378113548, 0.9240339218648643, 0.12685081183767785],
+    [0.9684754346966935, 0.3993633616536505, 0.5329521950092981]])
+
+
+def test_lhs_gives_the_documented_table(tmp_path: Path) -> None:
+    spec = load_spec(_write(tmp_path, GOOD.format(method="lhs")), samples=4)
+    u = UNIT_SEED_5  # columns in the spec's order: a7 (linear), a8 (log), delay (a set)
+    a7 = 3.1555e8 + u[:, 0] * (3.1555e9 - 3.1555e8)
+    a8 = 2.296e6 * (4.756e6 / 2.296e6) ** u[:, 1]
+    delay = np.floor(u[:, 2] * 2).astype(int)
+    got = spec.plant_points
+    # 1e-13: the log scale is exp(log lo + u (log hi - log lo)) there and a power here,
+    # a few ulps apart; a different sample differs in the first digit.
+    assert np.allclose([p["plant.a.a7"] for p in got], a7, rtol=1e-13, atol=0)
+    assert np.allclose([p["plant.a.a8"] for p in got], a8, rtol=1e-13, atol=0)
+    assert [p["sensor.delay_cycles"] for p in got] == delay.tolist()
+
+
 BAD = {
     "unknown top key": ("colour = 1\n", "unknown key 'colour'"),
     "unknown sampling key": ('[sampling]\nmethd = "lhs"\n', "unknown key 'methd'"),
