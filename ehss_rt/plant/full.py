@@ -52,10 +52,12 @@ from __future__ import annotations
 
 import math
 
+from ehss_rt.plant import equations
+from ehss_rt.plant.equations import AMP_INPUT_LIMIT_V, COULOMB_V_MPS
 from ehss_rt.plant.params import PlantParams
 
-__all__ = ["DP_REG_PA", "FORCES", "FRONT_ENDS", "PRESSURE_DYNAMICS", "FullPlant",
-           "AMP_INPUT_LIMIT_V"]
+__all__ = ["AMP_INPUT_LIMIT_V", "COULOMB_V_MPS", "DP_REG_PA", "FORCES", "FRONT_ENDS",
+           "PRESSURE_DYNAMICS", "FullPlant"]
 
 FRONT_ENDS: tuple[str, ...] = ("amplifier", "coil")
 # Solenoid force: sign(i) i^2 (two solenoids, a 4/3 valve) or i^2 as Eq. 9 prints it.
@@ -67,26 +69,10 @@ PRESSURE_DYNAMICS: tuple[str, ...] = ("chambers", "paper")
 # operating pressure drop, large enough to keep the slope at dp = 0 benign for RK4.
 DP_REG_PA = 1000.0
 
-# The DHZO reference input range: i_ref = i_fs * u / 10 V, saturating at +/-10 V.
-AMP_INPUT_LIMIT_V = 10.0
-
-#: Coulomb friction f_c sign(v) is smoothed as f_c v / (|v| + COULOMB_V_MPS): a sign function
-#: would make the load equation discontinuous at rest, which a fixed-step RK4 cannot
-#: integrate. At 5 mm/s the force is half f_c, at 50 mm/s (a slow move) 91 %. Its slope at
-#: rest, f_c / (COULOMB_V_MPS m_l), is a stiff mode: the substep is shortened to keep
+#: Coulomb friction is smoothed (equations.COULOMB_V_MPS). Its slope at rest,
+#: f_c / (COULOMB_V_MPS m_l), is a stiff mode: the substep is shortened to keep
 #: h f_c / (COULOMB_V_MPS m_l) <= COULOMB_H_LAMBDA (RK4 is stable to 2.78 on the real axis).
-COULOMB_V_MPS = 0.005
 COULOMB_H_LAMBDA = 1.5
-
-
-def dead_band(u: float, band_v: float) -> float:
-    """The valve's dead band, referred to its input: nothing within +-band_v, the command less
-    band_v beyond it (a spool overlap the amplifier does not compensate)."""
-    if u > band_v:
-        return u - band_v
-    if u < -band_v:
-        return u + band_v
-    return 0.0
 
 
 class FullPlant:
@@ -107,6 +93,8 @@ class FullPlant:
         "_signed",
         "_inv_h_max",
         "_c",
+        "_step",
+        "_derivatives",
         "i",
         "x_s",
         "x_s_dot",
@@ -194,6 +182,9 @@ class FullPlant:
             p.f_c / p.m_l,  # 23: Coulomb friction / m_l
             p.u_db,  # 24: valve dead band, V
         )
+        assert len(self._c) == len(equations.FULL.constants)
+        self._step, self._derivatives = equations.scalar(equations.FULL, **equations.flags_of(
+            self._amp, self._signed, p.f_c > 0.0, p.u_db > 0.0))
         self.reset()
 
     def reset(self) -> None:
@@ -232,225 +223,11 @@ class FullPlant:
         ) = (float(v) for v in state)
 
     def derivatives(self, state: tuple[float, ...], u: float) -> tuple[float, ...]:
-        """Right-hand side at `state` for input u, without the stops (reference solvers).
-
-        step() inlines exactly this; tests/plant checks that the two agree.
-        """
-        (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, _, _, beta2, fcm, udb) = self._c  # fmt: skip
-        signed = self._signed
-        i, xs, vs, p1, p2, xl, vl = state
-        rl = r2 - r1 * xs  # Eq. 2
-        if self._amp:
-            if u > AMP_INPUT_LIMIT_V:
-                u = AMP_INPUT_LIMIT_V
-            elif u < -AMP_INPUT_LIMIT_V:
-                u = -AMP_INPUT_LIMIT_V
-        if udb:  # in the valve, after the amplifier's input range
-            u = dead_band(u, udb)
-        if self._amp:
-            di = (kamp * u - i) * inv_tau
-        else:
-            di = rl * inv_n2 * (u - i * r - i * r1n2 / (rl * rl) * vs)  # Eq. 8
-        dvs = cf * i * (abs(i) if signed else i) / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12
-        if xs >= 0.0:
-            d1 = ps - p1  # supply -> chamber 1
-            d2 = p2  # chamber 2 -> tank
-        else:
-            d1 = p1  # chamber 1 -> tank (q1 < 0)
-            d2 = ps - p2  # supply -> chamber 2 (q2 < 0)
-        q1 = cq * xs * d1 / math.sqrt(math.sqrt(d1 * d1 + dp2reg))
-        q2 = cq * xs * d2 / math.sqrt(math.sqrt(d2 * d2 + dp2reg))
-        dp1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-        dp2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14 (negated: Eq. 17)
-        dvl = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 19-20
-        if fcm:
-            dvl -= fcm * vl / (abs(vl) + COULOMB_V_MPS)  # Coulomb friction (not the paper's)
-        return (di, vs, dvs, dp1, dp2, vl, dvl)
+        """Right-hand side at `state` for input u, without the stops (reference solvers);
+        generated from the same equations as step() (ehss_rt.plant.equations)."""
+        return self._derivatives(self, state, u)
 
     def step(self, valve_volts: float, dt_s: float) -> None:
-        """Advance dt_s with the input held, in ceil(dt_s/h_max) RK4 substeps."""
-        if not dt_s > 0.0:
-            return
-        nsub = int(dt_s * self._inv_h_max - 1e-6) + 1
-        h = dt_s / nsub
-        hh = 0.5 * h
-        h6 = h / 6.0
-        (r1, r2, r, inv_n2, r1n2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl,
-         inv_ml, kamp, inv_tau, xsmax, stroke, beta2, fcm, udb) = self._c  # fmt: skip
-        sqrt = math.sqrt
-        amp = self._amp
-        signed = self._signed
-        u = valve_volts
-        vc = COULOMB_V_MPS
-        if amp:
-            if u > AMP_INPUT_LIMIT_V:
-                u = AMP_INPUT_LIMIT_V
-            elif u < -AMP_INPUT_LIMIT_V:
-                u = -AMP_INPUT_LIMIT_V
-        if udb:  # in the valve, after the amplifier's input range
-            u = dead_band(u, udb)
-        if amp:
-            iref = kamp * u
-        else:
-            iref = 0.0
-        i = self.i
-        xs = self.x_s
-        vs = self.x_s_dot
-        p1 = self.p1
-        p2 = self.p2
-        xl = self.position_m
-        vl = self.velocity_mps
-        for _ in range(nsub):
-            # ---- stage 1 at (i, xs, vs, p1, p2, xl, vl)
-            rl = r2 - r1 * xs  # Eq. 2
-            rl2 = rl * rl
-            if amp:
-                k1i = (iref - i) * inv_tau
-            else:
-                k1i = rl * inv_n2 * (u - i * r - i * r1n2 / rl2 * vs)  # Eq. 8
-            k1v = cf * i * (abs(i) if signed else i) / rl2 - a5 * vs - a6 * xs  # Eq. 12
-            if xs >= 0.0:
-                d1 = ps - p1
-                d2 = p2
-            else:
-                d1 = p1
-                d2 = ps - p2
-            q1 = cq * xs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
-            q2 = cq * xs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
-            k1p1 = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-            k1p2 = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
-            k1a = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
-            if fcm:
-                k1a -= fcm * vl / (abs(vl) + vc)
-            k1x = vs
-            k1l = vl
-            # ---- stage 2 at y + h/2 k1
-            si = i + hh * k1i
-            sxs = xs + hh * k1x
-            svs = vs + hh * k1v
-            sp1 = p1 + hh * k1p1
-            sp2 = p2 + hh * k1p2
-            sxl = xl + hh * k1l
-            svl = vl + hh * k1a
-            rl = r2 - r1 * sxs
-            rl2 = rl * rl
-            if amp:
-                k2i = (iref - si) * inv_tau
-            else:
-                k2i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k2v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
-            if sxs >= 0.0:
-                d1 = ps - sp1
-                d2 = sp2
-            else:
-                d1 = sp1
-                d2 = ps - sp2
-            q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
-            q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
-            k2p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k2p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
-            k2a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
-            if fcm:
-                k2a -= fcm * svl / (abs(svl) + vc)
-            k2x = svs
-            k2l = svl
-            # ---- stage 3 at y + h/2 k2
-            si = i + hh * k2i
-            sxs = xs + hh * k2x
-            svs = vs + hh * k2v
-            sp1 = p1 + hh * k2p1
-            sp2 = p2 + hh * k2p2
-            sxl = xl + hh * k2l
-            svl = vl + hh * k2a
-            rl = r2 - r1 * sxs
-            rl2 = rl * rl
-            if amp:
-                k3i = (iref - si) * inv_tau
-            else:
-                k3i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k3v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
-            if sxs >= 0.0:
-                d1 = ps - sp1
-                d2 = sp2
-            else:
-                d1 = sp1
-                d2 = ps - sp2
-            q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
-            q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
-            k3p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k3p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
-            k3a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
-            if fcm:
-                k3a -= fcm * svl / (abs(svl) + vc)
-            k3x = svs
-            k3l = svl
-            # ---- stage 4 at y + h k3
-            si = i + h * k3i
-            sxs = xs + h * k3x
-            svs = vs + h * k3v
-            sp1 = p1 + h * k3p1
-            sp2 = p2 + h * k3p2
-            sxl = xl + h * k3l
-            svl = vl + h * k3a
-            rl = r2 - r1 * sxs
-            rl2 = rl * rl
-            if amp:
-                k4i = (iref - si) * inv_tau
-            else:
-                k4i = rl * inv_n2 * (u - si * r - si * r1n2 / rl2 * svs)
-            k4v = cf * si * (abs(si) if signed else si) / rl2 - a5 * svs - a6 * sxs
-            if sxs >= 0.0:
-                d1 = ps - sp1
-                d2 = sp2
-            else:
-                d1 = sp1
-                d2 = ps - sp2
-            q1 = cq * sxs * d1 / sqrt(sqrt(d1 * d1 + dp2reg))
-            q2 = cq * sxs * d2 / sqrt(sqrt(d2 * d2 + dp2reg))
-            k4p1 = beta * (q1 - aa * svl) / (v10 + aa * sxl)
-            k4p2 = beta2 * (ab * svl - q2) / (v20 - ab * sxl)
-            k4a = (aa * sp1 - ab * sp2 - bl * svl) * inv_ml
-            if fcm:
-                k4a -= fcm * svl / (abs(svl) + vc)
-            # k4x = svs and k4l = svl are used directly below.
-            # ---- combine
-            i += h6 * (k1i + 2.0 * (k2i + k3i) + k4i)
-            xs += h6 * (k1x + 2.0 * (k2x + k3x) + svs)
-            vs += h6 * (k1v + 2.0 * (k2v + k3v) + k4v)
-            p1 += h6 * (k1p1 + 2.0 * (k2p1 + k3p1) + k4p1)
-            p2 += h6 * (k1p2 + 2.0 * (k2p2 + k3p2) + k4p2)
-            xl += h6 * (k1l + 2.0 * (k2l + k3l) + svl)
-            vl += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-            # ---- stops: clamp the position, drop velocity that pushes into the stop
-            if xs > xsmax:
-                xs = xsmax
-                if vs > 0.0:
-                    vs = 0.0
-            elif xs < -xsmax:
-                xs = -xsmax
-                if vs < 0.0:
-                    vs = 0.0
-            if xl > stroke:
-                xl = stroke
-                if vl > 0.0:
-                    vl = 0.0
-            elif xl < 0.0:
-                xl = 0.0
-                if vl < 0.0:
-                    vl = 0.0
-            if p1 < 0.0:
-                p1 = 0.0
-            elif p1 > ps:
-                p1 = ps
-            if p2 < 0.0:
-                p2 = 0.0
-            elif p2 > ps:
-                p2 = ps
-        self.i = i
-        self.x_s = xs
-        self.x_s_dot = vs
-        self.p1 = p1
-        self.p2 = p2
-        self.position_m = xl
-        self.velocity_mps = vl
+        """Advance dt_s with the input held, in ceil(dt_s/h_max) RK4 substeps (the code
+        generated from ehss_rt.plant.equations for this plant's options)."""
+        self._step(self, valve_volts, dt_s)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import random
 
+from ehss_rt.plant import equations
 from ehss_rt.plant.full import AMP_INPUT_LIMIT_V, FORCES, FRONT_ENDS
 from ehss_rt.plant.params import PAPER_INTERVALS, PlantParams
 
@@ -93,6 +94,8 @@ class IntervalPlant:
         "_signed",
         "_inv_h_max",
         "_c",
+        "_step",
+        "_derivatives",
         "i",
         "x_s",
         "x_s_dot",
@@ -171,6 +174,9 @@ class IntervalPlant:
             -params.n * params.p_s,  # 14: dp at p1 = 0, p2 = p_s
             params.p_s,  # 15: dp at p1 = p_s, p2 = 0
         )
+        assert len(self._c) == len(equations.INTERVAL.constants)
+        self._step, self._derivatives = equations.scalar(
+            equations.INTERVAL, **equations.flags_of(self._amp, self._signed))
         self.reset()
 
     def reset(self) -> None:
@@ -197,136 +203,11 @@ class IntervalPlant:
         ) = (float(v) for v in state)
 
     def derivatives(self, state: tuple[float, ...], u: float) -> tuple[float, ...]:
-        """Right-hand side of Eq. 23 at `state`, without the stops (reference solvers)."""
-        a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, kamp, inv_tau, _, _, _, _ = self._c
-        x1, x2, x3, x4, _, x6 = state
-        signed = self._signed
-        if self._amp:
-            if u > AMP_INPUT_LIMIT_V:
-                u = AMP_INPUT_LIMIT_V
-            elif u < -AMP_INPUT_LIMIT_V:
-                u = -AMP_INPUT_LIMIT_V
-            d1 = (kamp * u - x1) * inv_tau
-        else:
-            d1 = a1 * u - a2 * x1 - a3 * x1 * x3  # 23a
-        d3 = a4 * x1 * (abs(x1) if signed else x1) - a5 * x3 - a6 * x2  # 23c
-        d4 = a7 * x2 - a8 * x6  # 23d
-        d6 = a9 * x4 - a10 * x6  # 23f
-        return (d1, x3, d3, d4, x6, d6)
+        """Right-hand side of Eq. 23 at `state`, without the stops (reference solvers);
+        generated from the same equations as step() (ehss_rt.plant.equations)."""
+        return self._derivatives(self, state, u)
 
     def step(self, valve_volts: float, dt_s: float) -> None:
-        """Advance dt_s with the input held, in ceil(dt_s/h_max) RK4 substeps."""
-        if not dt_s > 0.0:
-            return
-        nsub = int(dt_s * self._inv_h_max - 1e-6) + 1
-        h = dt_s / nsub
-        hh = 0.5 * h
-        h6 = h / 6.0
-        (a1, a2, a3, a4, a5, a6, a7, a8, a9, a10, kamp, inv_tau, xsmax, stroke, dpmin,
-         dpmax) = self._c  # fmt: skip
-        amp = self._amp
-        signed = self._signed
-        u = valve_volts
-        if amp:
-            if u > AMP_INPUT_LIMIT_V:
-                u = AMP_INPUT_LIMIT_V
-            elif u < -AMP_INPUT_LIMIT_V:
-                u = -AMP_INPUT_LIMIT_V
-            iref = kamp * u
-        else:
-            iref = 0.0
-        a1u = a1 * u
-        x1 = self.i
-        x2 = self.x_s
-        x3 = self.x_s_dot
-        x4 = self.dp
-        x5 = self.position_m
-        x6 = self.velocity_mps
-        for _ in range(nsub):
-            # stage 1
-            if amp:
-                k1a = (iref - x1) * inv_tau
-            else:
-                k1a = a1u - a2 * x1 - a3 * x1 * x3  # 23a
-            k1b = x3  # 23b
-            k1c = a4 * x1 * (abs(x1) if signed else x1) - a5 * x3 - a6 * x2  # 23c
-            k1d = a7 * x2 - a8 * x6  # 23d
-            k1e = x6  # 23e
-            k1f = a9 * x4 - a10 * x6  # 23f
-            # stage 2
-            s1 = x1 + hh * k1a
-            s2 = x2 + hh * k1b
-            s3 = x3 + hh * k1c
-            s4 = x4 + hh * k1d
-            s6 = x6 + hh * k1f
-            if amp:
-                k2a = (iref - s1) * inv_tau
-            else:
-                k2a = a1u - a2 * s1 - a3 * s1 * s3
-            k2b = s3
-            k2c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
-            k2d = a7 * s2 - a8 * s6
-            k2e = s6
-            k2f = a9 * s4 - a10 * s6
-            # stage 3
-            s1 = x1 + hh * k2a
-            s2 = x2 + hh * k2b
-            s3 = x3 + hh * k2c
-            s4 = x4 + hh * k2d
-            s6 = x6 + hh * k2f
-            if amp:
-                k3a = (iref - s1) * inv_tau
-            else:
-                k3a = a1u - a2 * s1 - a3 * s1 * s3
-            k3b = s3
-            k3c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
-            k3d = a7 * s2 - a8 * s6
-            k3e = s6
-            k3f = a9 * s4 - a10 * s6
-            # stage 4
-            s1 = x1 + h * k3a
-            s2 = x2 + h * k3b
-            s3 = x3 + h * k3c
-            s4 = x4 + h * k3d
-            s6 = x6 + h * k3f
-            if amp:
-                k4a = (iref - s1) * inv_tau
-            else:
-                k4a = a1u - a2 * s1 - a3 * s1 * s3
-            k4c = a4 * s1 * (abs(s1) if signed else s1) - a5 * s3 - a6 * s2
-            k4d = a7 * s2 - a8 * s6
-            k4f = a9 * s4 - a10 * s6
-            # combine (k4b = s3, k4e = s6)
-            x1 += h6 * (k1a + 2.0 * (k2a + k3a) + k4a)
-            x2 += h6 * (k1b + 2.0 * (k2b + k3b) + s3)
-            x3 += h6 * (k1c + 2.0 * (k2c + k3c) + k4c)
-            x4 += h6 * (k1d + 2.0 * (k2d + k3d) + k4d)
-            x5 += h6 * (k1e + 2.0 * (k2e + k3e) + s6)
-            x6 += h6 * (k1f + 2.0 * (k2f + k3f) + k4f)
-            # stops: clamp the position, drop velocity that pushes into the stop
-            if x2 > xsmax:
-                x2 = xsmax
-                if x3 > 0.0:
-                    x3 = 0.0
-            elif x2 < -xsmax:
-                x2 = -xsmax
-                if x3 < 0.0:
-                    x3 = 0.0
-            if x5 > stroke:
-                x5 = stroke
-                if x6 > 0.0:
-                    x6 = 0.0
-            elif x5 < 0.0:
-                x5 = 0.0
-                if x6 < 0.0:
-                    x6 = 0.0
-            if x4 > dpmax:
-                x4 = dpmax
-            elif x4 < dpmin:
-                x4 = dpmin
-        self.i = x1
-        self.x_s = x2
-        self.x_s_dot = x3
-        self.dp = x4
-        self.position_m = x5
-        self.velocity_mps = x6
+        """Advance dt_s with the input held, in ceil(dt_s/h_max) RK4 substeps (the code
+        generated from ehss_rt.plant.equations for this plant's options)."""
+        self._step(self, valve_volts, dt_s)

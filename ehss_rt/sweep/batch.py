@@ -8,8 +8,11 @@ law, the supervisor (start-up gating, ramp-in, clamp, slew, the position, veloci
 non-finite limits, latched trips), the valve write, the reference's start at enable, and the
 metrics over the live cycles (ehss_rt.report.metrics_from_columns).
 
-What is not shared with the scalar path is written twice: the plant right-hand sides, the
-laws' updates and the supervisor's checks. Every constant is read from the scalar objects
+The plant's input, right-hand side and stops are not written here: they are the numpy forms
+generated from the one set of equations the scalar step is generated from
+(ehss_rt.plant.equations). What is still written twice: the laws' updates and the
+supervisor's checks (left for the laws' step() to settle first). Every constant is read from
+the scalar objects
 built for each point (FullPlant._c, IntervalPlant._c, the laws' gains, the Supervisor's
 limits), so the derived numbers have one definition. tests/sweep/test_batch_equivalence.py
 runs random points of each controller through both and keeps the twins honest.
@@ -29,8 +32,7 @@ import numpy as np
 
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError
 from ehss_rt.metrics import SETTLING_BAND
-from ehss_rt.plant import b0_from_plant_file
-from ehss_rt.plant.full import COULOMB_V_MPS
+from ehss_rt.plant import b0_from_plant_file, equations
 from ehss_rt.runner import command_limit
 
 TRIP_NONE, TRIP_POSITION, TRIP_VELOCITY, TRIP_NOT_FINITE, TRIP_REFUSED = 0, 1, 2, 3, 4
@@ -85,171 +87,87 @@ def check_supported(cfg: dict[str, Any]) -> None:
 # ---- plants ---------------------------------------------------------------------------
 
 
-def _stops(x: np.ndarray, pos: int, lo: Any, hi: Any) -> None:
-    """The hard stops of the scalar plants: clamp row ``pos`` of the state, drop the
-    velocity (row ``pos + 1``) that pushes into the stop. Rarely active: checked first."""
-    xp = x[pos]
-    over = xp > hi
-    under = xp < lo
-    if not (over.any() or under.any()):
-        return
-    vp = x[pos + 1]
-    np.copyto(xp, hi, where=over)
-    np.copyto(vp, 0.0, where=over & (vp > 0.0))
-    np.copyto(xp, lo, where=under)
-    np.copyto(vp, 0.0, where=under & (vp < 0.0))
-
-
 class _Rk4Batch:
     """Fixed-step RK4 over a (states x N) array, as the scalar plants' step(): the input
-    held, ceil(dt / h_max) substeps, the stops after each substep."""
+    held, ceil(dt / h_max) substeps, the stops after each substep. The input, right-hand
+    side and stops are the numpy forms generated from the plant's one set of equations
+    (ehss_rt.plant.equations)."""
 
-    n_states = 0
+    model: equations.Model
 
-    def __init__(self, plants: Sequence[Any]) -> None:
+    def __init__(self, plants: Sequence[Any], **flags: bool) -> None:
         c = np.array([p._c for p in plants], dtype=float).T  # constants x N
         self.c = [c[j].copy() for j in range(c.shape[0])]
-        self.inv_h_max = plants[0]._inv_h_max
-        self.signed = getattr(plants[0], "_signed", True)  # the force option, where it exists
+        # The plant's own substep (shorter where Coulomb friction is stiff), the shortest
+        # of any point's: the batch steps all points alike.
+        self.inv_h_max = max(p._inv_h_max for p in plants)
+        self._iref, self._rhs, self._limit = equations.batch(self.model, **equations.flags_of(
+            True, plants[0]._signed, **flags))
         self.initial = np.array([p.state() for p in plants], dtype=float).T.copy()
-        n = len(plants)
-        self.k = [np.empty((self.n_states, n)) for _ in range(4)]
-        self.stage = np.empty((self.n_states, n))
+        n, n_states = len(plants), len(self.model.states)
+        self.k = [np.empty((n_states, n)) for _ in range(4)]
+        self.stage = np.empty((n_states, n))
         self.reset()
 
     def reset(self) -> None:
         self.x = self.initial.copy()
 
-    def _rhs(self, x: np.ndarray, iref: np.ndarray, out: np.ndarray) -> None:
-        raise NotImplementedError
+    @property
+    def position(self) -> np.ndarray:
+        return self.x[self.model.states.index(self.POSITION)]
 
-    def _limit(self, x: np.ndarray) -> None:
-        raise NotImplementedError
-
-    def _input(self, u: np.ndarray) -> np.ndarray:
-        return u
+    @property
+    def velocity(self) -> np.ndarray:
+        return self.x[self.model.states.index(self.POSITION) + 1]
 
     def step(self, u: np.ndarray, dt_s: float) -> None:
         nsub = int(dt_s * self.inv_h_max - 1e-6) + 1
         h = dt_s / nsub
         hh = 0.5 * h
         h6 = h / 6.0
-        iref = self.c[self.KAMP] * self._input(np.clip(u, -10.0, 10.0))  # the amplifier's range
+        c, rhs = self.c, self._rhs
+        iref = self._iref(u, c)
         x = self.x
         k1, k2, k3, k4 = self.k
         y = self.stage
         for _ in range(nsub):
-            self._rhs(x, iref, k1)
+            rhs(x, iref, k1, c)
             np.multiply(k1, hh, out=y)
             y += x
-            self._rhs(y, iref, k2)
+            rhs(y, iref, k2, c)
             np.multiply(k2, hh, out=y)
             y += x
-            self._rhs(y, iref, k3)
+            rhs(y, iref, k3, c)
             np.multiply(k3, h, out=y)
             y += x
-            self._rhs(y, iref, k4)
+            rhs(y, iref, k4, c)
             k2 += k3
             k2 *= 2.0
             k2 += k1
             k2 += k4
             k2 *= h6
             x += k2
-            self._limit(x)
+            self._limit(x, c)
 
 
 class FullBatch(_Rk4Batch):
     """FullPlant (ehss_rt.plant.full) over N points: its step() with arrays."""
 
-    n_states = 7
-    KAMP = 18
+    model = equations.FULL
+    POSITION = "xl"
 
     def __init__(self, plants: Sequence[Any]) -> None:
-        super().__init__(plants)
-        # The plant's own substep (shorter where Coulomb friction is stiff), the shortest
-        # of any point's: the batch steps all points alike.
-        self.inv_h_max = max(p._inv_h_max for p in plants)
-        self.friction = bool(np.any(self.c[23] > 0.0))
-        self.dead_band = bool(np.any(self.c[24] > 0.0))
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.x[5]
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.x[6]
-
-    def _rhs(self, x: np.ndarray, iref: np.ndarray, out: np.ndarray) -> None:
-        c = self.c  # FullPlant._c, by position
-        r1, r2, cf, a5, a6, cq, dp2reg, ps, beta, aa, ab, v10, v20, bl, inv_ml, inv_tau = (
-            c[0], c[1], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15],
-            c[16], c[17], c[19])
-        beta2 = c[22] if len(c) > 22 else beta  # chamber 2's (negated for Eq. 17 as printed)
-        i, xs, vs, p1, p2, xl, vl = x
-        rl = r2 - r1 * xs  # Eq. 2
-        out[0] = (iref - i) * inv_tau
-        out[1] = vs
-        force = np.abs(i) if self.signed else i  # sign(i) i^2 (two solenoids) or Eq. 9's i^2
-        out[2] = cf * i * force / (rl * rl) - a5 * vs - a6 * xs  # Eq. 12
-        pos = xs >= 0.0
-        d1 = np.where(pos, ps - p1, p1)
-        d2 = np.where(pos, p2, ps - p2)
-        cqx = cq * xs
-        q1 = cqx * d1 / np.sqrt(np.sqrt(d1 * d1 + dp2reg))
-        q2 = cqx * d2 / np.sqrt(np.sqrt(d2 * d2 + dp2reg))
-        out[3] = beta * (q1 - aa * vl) / (v10 + aa * xl)  # Eq. 13
-        out[4] = beta2 * (ab * vl - q2) / (v20 - ab * xl)  # Eq. 14
-        out[5] = vl
-        out[6] = (aa * p1 - ab * p2 - bl * vl) * inv_ml  # Eq. 20
-        if self.friction:  # Coulomb friction, smoothed as FullPlant smooths it
-            out[6] -= c[23] * vl / (np.abs(vl) + COULOMB_V_MPS)
-
-    def _input(self, u: np.ndarray) -> np.ndarray:
-        """FullPlant's dead band on the valve's input."""
-        if not self.dead_band:
-            return u
-        band = self.c[24]
-        return np.where(u > band, u - band, np.where(u < -band, u + band, 0.0))
-
-    def _limit(self, x: np.ndarray) -> None:
-        c = self.c
-        _stops(x, 1, -c[20], c[20])
-        _stops(x, 5, 0.0, c[21])
-        np.clip(x[3:5], 0.0, c[10], out=x[3:5])
+        c23 = [p._c[23] for p in plants]  # friction and dead band, where any point has them
+        c24 = [p._c[24] for p in plants]
+        super().__init__(plants, friction=any(v > 0.0 for v in c23),
+                         dead_band=any(v > 0.0 for v in c24))
 
 
 class IntervalBatch(_Rk4Batch):
     """IntervalPlant (Eq. 23, ehss_rt.plant.interval) over N points."""
 
-    n_states = 6
-    KAMP = 10
-
-    @property
-    def position(self) -> np.ndarray:
-        return self.x[4]
-
-    @property
-    def velocity(self) -> np.ndarray:
-        return self.x[5]
-
-    def _rhs(self, x: np.ndarray, iref: np.ndarray, out: np.ndarray) -> None:
-        c = self.c  # IntervalPlant._c, by position
-        a4, a5, a6, a7, a8, a9, a10, inv_tau = c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[11]
-        x1, x2, x3, x4, _, x6 = x
-        out[0] = (iref - x1) * inv_tau
-        out[1] = x3  # 23b
-        force = np.abs(x1) if self.signed else x1
-        out[2] = a4 * x1 * force - a5 * x3 - a6 * x2  # 23c
-        out[3] = a7 * x2 - a8 * x6  # 23d
-        out[4] = x6  # 23e
-        out[5] = a9 * x4 - a10 * x6  # 23f
-
-    def _limit(self, x: np.ndarray) -> None:
-        c = self.c
-        _stops(x, 1, -c[12], c[12])
-        _stops(x, 4, 0.0, c[13])
-        np.clip(x[3], c[14], c[15], out=x[3])
+    model = equations.INTERVAL
+    POSITION = "x5"
 
 
 def make_batch_plant(cfgs: Sequence[dict[str, Any]]) -> FullBatch | IntervalBatch:
