@@ -13,7 +13,7 @@ from typing import Any
 from ehss_rt.config import public
 from ehss_rt.console import ConsoleOptions, ConsoleProcess, announce
 from ehss_rt.console.paramsets import dumps, live_config
-from ehss_rt.console.tunables import bind, declared
+from ehss_rt.console.tunables import bind, declared, make_judge
 from ehss_rt.core.mailbox import Mailbox
 from ehss_rt.log import get_logger
 
@@ -30,12 +30,10 @@ class LiveTuning:
         self.tunables = declared(cfg, controller_cfg)
         self.bindings = bind(self.tunables, controller, reference, supervisor, loop)
         self.loop = loop
-        self.mailbox = Mailbox(self.bindings, supervisor, self._event)
+        self.mailbox = Mailbox(self.bindings, supervisor,
+                               make_judge(self.tunables, reference, loop))
         loop.mailbox = self.mailbox
         self.process: Any = None
-
-    def _event(self, event: dict[str, Any]) -> None:
-        self.loop.recorder.event(event)  # the one place an audit event enters the recording
 
     def values(self) -> dict[str, float]:
         return {b.name: b.get() for b in self.bindings}
@@ -45,6 +43,8 @@ class LiveTuning:
                                                    "do": self.controller_cfg["do"]}}
 
     def start(self, options: ConsoleOptions, path: Path, dry_run: bool) -> None:
+        # the one place audit events enter the recording: its event ring, now that it is open
+        self.mailbox.audit = self.loop.recorder.audit
         values = self.values()
         spec = {"mailbox": self.mailbox.name, "recording": str(path.resolve()),
                 "rate_hz": self.cfg["loop"]["rate_hz"], "config": self.config(),

@@ -30,7 +30,17 @@ from ehss_rt.console.capture import Capture, TriggerSpec
 from ehss_rt.console.paramsets import changes_from, diff, dumps, live_config
 from ehss_rt.console.stream import LIVE_CHANNELS, Tail, UdpStream, decimate
 from ehss_rt.console.tunables import ChangeError, Tunable, check_changes
-from ehss_rt.core.mailbox import APPLIED, REFUSED_STATE, MailboxClient
+from ehss_rt.core.mailbox import (
+    APPLIED,
+    REFUSALS,
+    REFUSED_AUDIT,
+    REFUSED_INVALID,
+    REFUSED_LIMITS,
+    REFUSED_LOOSEN,
+    REFUSED_STATE,
+    REFUSED_TARGET,
+    MailboxClient,
+)
 from ehss_rt.core.recorder import read_events
 from ehss_rt.core.safety import RUNNING, STARTING, STATE_NAMES
 from ehss_rt.log import get_logger
@@ -100,13 +110,11 @@ class Console:
         self.recording = Path(spec["recording"])
         self.config: dict[str, Any] = spec["config"]
         self.tunables: dict[str, Tunable] = {}
-        self.live: dict[str, float] = {}
         self.order: list[str] = []
         for t in spec["tunables"]:
-            value = t.pop("value")
+            t.pop("value")  # the loop's block has the live value (the ``live`` property)
             t.pop("type", None)
             self.tunables[t["name"]] = Tunable(**t)
-            self.live[t["name"]] = value
             self.order.append(t["name"])
         self.mailbox = MailboxClient(spec["mailbox"])
         self.tail = Tail(str(self.recording))
@@ -122,6 +130,8 @@ class Console:
         self.read_limit = RateLimit(100.0, 200.0)
         self.operator: dict[str, Any] | None = None
         self.change_lock = asyncio.Lock()
+        self.pending: dict[str, Any] | None = None  # a change whose ack timed out
+        self.late: dict[str, Any] | None = None  # ... and its outcome, once the ack came
         self.port = 0
         self.host = spec["host"]
         self.loopback_only = is_loopback(self.host)
@@ -140,6 +150,7 @@ class Console:
             await asyncio.sleep(TICK_S)
 
     def tick(self) -> None:
+        self._late_ack()
         rows = self.tail.poll()
         if self.t0_epoch_ms is None:
             start_ns = self.mailbox.loop_status()["start_ns"]
@@ -280,14 +291,24 @@ class Console:
         out["columns"] = self.tail.columns
         return web.json_response(out)
 
+    @property
+    def live(self) -> dict[str, float]:
+        """The values the loop uses now, read from its block (never a copy kept here)."""
+        return dict(zip(self.order, self.mailbox.live_values(len(self.order)), strict=True))
+
     async def get_params(self, request: web.Request) -> web.Response:
+        self._late_ack()
+        live = self.live
         params = {}
         for name in self.order:
             t = self.tunables[name]
-            params[name] = {"value": self.live[name], "unit": t.unit, "min": t.min,
+            params[name] = {"value": live[name], "unit": t.unit, "min": t.min,
                             "max": t.max, "min_exclusive": t.min_exclusive,
                             "tighten": t.tighten or None, "doc": t.doc, "type": "float"}
-        return web.json_response({"params": params, "pending": self.mailbox.busy()})
+        pending = None if self.pending is None else {
+            k: self.pending[k] for k in ("values", "who", "queued_unix")}
+        return web.json_response({"params": params, "pending": pending,
+                                  "late_ack": self.late})
 
     async def post_params(self, request: web.Request) -> web.Response:
         who, refused = await self._write_gate(request)
@@ -299,21 +320,63 @@ class Console:
             return _error(400, f"malformed JSON: {str(exc)[:200]}")
         return await self._change(changes, who)
 
+    def _late_ack(self) -> None:
+        """A change whose ack timed out: once the loop has taken it, its outcome (applied or
+        refused, and at which cycle) is logged and shown by GET /api/params as ``late_ack``."""
+        p = self.pending
+        if p is None or self.mailbox.ack_seq() != p["seq"]:
+            return
+        self.pending = None
+        ack = self.mailbox.ack(len(p["names"]))
+        outcome = self._outcome(ack, p["names"], p["values"], p["who"])
+        self.late = {"values": p["values"], "who": p["who"], "queued_unix": p["queued_unix"],
+                     "status": outcome[0], **outcome[1]}
+        log.warning("console.late_ack", **self.late)
+
+    def _outcome(self, ack: dict[str, Any], names: list[str], values: dict[str, float],
+                 who: str) -> tuple[int, dict[str, Any]]:
+        """(HTTP status, body) of the loop's answer to a change."""
+        status = ack["status"]
+        if status == APPLIED:
+            old = dict(zip(names, ack["old"], strict=True))
+            for name in names:
+                log.info("console.change", cycle=ack["cycle"], t_s=ack["t_s"], name=name,
+                         old=old[name], new=values[name], who=who)
+            return 200, {"applied_cycle": ack["cycle"], "t_s": ack["t_s"], "values": values,
+                         "old": old}
+        index = ack["index"]
+        name = self.order[index] if index is not None and index < len(self.order) else None
+        why = REFUSALS.get(status, f"refused (status {status})")
+        if name is not None and status in (REFUSED_LOOSEN, REFUSED_INVALID):
+            why = f"{name}: {ack['asked']!r} {why} ({ack['live']!r} {self.tunables[name].unit})"
+        elif name is not None and status == REFUSED_TARGET:
+            why = (f"the reference's target {ack['asked']:.6g} m (base + offset + amplitude) "
+                   f"lies outside the live limit {name} = {ack['live']!r} m")
+        elif status == REFUSED_LIMITS:
+            why = f"{why} ({ack['asked']!r} >= {ack['live']!r} m)"
+        log.warning("console.refused_by_loop", cycle=ack["cycle"], reason=why, who=who)
+        code = 409 if status in (REFUSED_STATE, REFUSED_AUDIT) else 400
+        return code, {"error": f"refused by the loop: {why}", "refused_cycle": ack["cycle"]}
+
     async def _change(self, changes: Any, who: str) -> web.Response:
-        row = self.last_row
-        i = self.tail.index
-        position = float(row[i["position_m"]]) if row is not None else None
-        try:
-            clean = check_changes(changes, self.tunables, self.live, position)
-        except ChangeError as exc:
-            return _error(400, str(exc))
-        state = int(row[i["state"]]) if row is not None else STARTING
-        if state not in (STARTING, RUNNING):
-            return _error(409, f"refused: the loop is {STATE_NAMES[state]}; changes are taken "
-                               "only while starting or running")
+        # One lock from the check to the ack: a second client's change is checked against
+        # the values the loop took for the first one (the loop checks again, and decides).
         async with self.change_lock:
-            if self.mailbox.busy():
-                return _error(409, "a change is still waiting for the loop")
+            self._late_ack()
+            if self.pending is not None or self.mailbox.busy():
+                return _error(409, "a change is still waiting for the loop (GET /api/params "
+                                   "shows it as pending)")
+            row = self.last_row
+            i = self.tail.index
+            position = float(row[i["position_m"]]) if row is not None else None
+            try:
+                clean = check_changes(changes, self.tunables, self.live, position)
+            except ChangeError as exc:
+                return _error(400, str(exc))
+            state = self.mailbox.loop_status()["state"]
+            if state not in (STARTING, RUNNING):
+                return _error(409, f"refused: the loop is {STATE_NAMES[state]}; changes are "
+                                   "taken only while starting or running")
             names = list(clean)
             entries = [(self.order.index(n), clean[n]) for n in names]
             queued_ns = time.monotonic_ns()
@@ -321,20 +384,16 @@ class Console:
             deadline = time.monotonic() + ACK_TIMEOUT_S
             while self.mailbox.ack_seq() != seq:
                 if time.monotonic() > deadline:
-                    return _error(504, "the loop has not taken the change yet; it will when it "
-                                       "runs its next cycle (GET /api/params shows the values)")
+                    self.pending = {"seq": seq, "names": names, "values": clean, "who": who,
+                                    "queued_unix": time.time() - ACK_TIMEOUT_S}
+                    return _error(504, "the loop has not taken the change yet; it stays "
+                                       "pending until it does (GET /api/params shows it, and "
+                                       "its outcome as late_ack)")
                 await asyncio.sleep(0.001)
             ack = self.mailbox.ack(len(entries))
-        if ack["status"] == REFUSED_STATE:
-            return _error(409, "refused by the loop: it is tripped, stopping or done")
-        if ack["status"] != APPLIED:
-            return _error(400, "refused by the loop's own range check")
-        old = dict(zip(names, ack["old"], strict=True))
-        self.live.update(clean)
-        for name in names:
-            log.info("console.change", cycle=ack["cycle"], t_s=ack["t_s"], name=name,
-                     old=old[name], new=clean[name], who=who)
-        out = {"applied_cycle": ack["cycle"], "t_s": ack["t_s"], "values": clean, "old": old}
+        code, out = self._outcome(ack, names, clean, who)
+        if code != 200:
+            return web.json_response(out, status=code)
         ls = self.mailbox.loop_status()
         if ls["start_ns"] and ls["period_ns"] and self.spec.get("clock") == "real":
             # the cycle running when the request was written: applied - queued = hand-over

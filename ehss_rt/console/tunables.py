@@ -18,6 +18,13 @@ Bumpless (what a change does to the law's state; nothing is reset):
   moves at once (a proportional term has no state to absorb a change).
 - reference: a new amplitude is a new step target from the same base; a sine's new
   frequency keeps its phase continuous.
+
+The loop is the judge (:mod:`ehss_rt.core.mailbox`): each binding carries its tighten-only
+direction, checked against the value the loop uses when it applies the change, and
+:func:`make_judge` gives it the rules across values: the position limits stay in order, and
+every level the reference will visit (base + offset + amplitude, a sine's both peaks, a
+ramp's end, a profile's extremes) lies inside them. :func:`check_changes` is the console's
+courtesy check of the same rules, so that most refusals need no round trip to the loop.
 """
 
 from __future__ import annotations
@@ -27,7 +34,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ehss_rt.config import REFERENCE, SAFETY
-from ehss_rt.core.mailbox import Binding
+from ehss_rt.core.mailbox import APPLIED, REFUSED_LIMITS, REFUSED_TARGET, Binding, Judge
 
 # tighten: "down" = may only decrease while live, "up" = may only increase.
 
@@ -184,8 +191,69 @@ def bind(tunables: list[Tunable], controller: Any, reference: Any, supervisor: A
     out = []
     for t in tunables:
         get, put = _accessors(t.name, controller, reference, supervisor, loop)
-        out.append(Binding(t.name, t.min, t.max, get, put))
+        out.append(Binding(t.name, t.min, t.max, get, put, _TIGHTEN[t.tighten]))
     return out
+
+
+_TIGHTEN = {"": 0, "down": -1, "up": 1}
+_OK = (APPLIED, 0, 0.0, 0.0)
+
+
+def reference_span(reference: Any, base_m: float, offset_m: float, amplitude_m: float,
+                   rate_mps: float) -> tuple[float, float]:
+    """The lowest and highest level ``reference`` will visit with these values (a ramp's
+    ``amplitude_m`` is the bound on its travel, in the direction of ``rate_mps``)."""
+    level = base_m + offset_m
+    kind = type(reference).__name__
+    if kind == "Sine":
+        return level - abs(amplitude_m), level + abs(amplitude_m)
+    if kind == "Ramp":
+        end = level + math.copysign(amplitude_m, rate_mps) if rate_mps else level
+        return min(level, end), max(level, end)
+    if kind == "Profile":
+        return level + min(reference.positions_m), level + max(reference.positions_m)
+    return min(level, level + amplitude_m), max(level, level + amplitude_m)  # step, pulse
+
+
+def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> Judge:
+    """The rules across values that the loop checks when it applies a change (after each
+    value's range and tighten-only direction): the position limits stay in order, and the
+    reference's levels stay inside them. Before the valve is enabled a relative reference has
+    no base yet (it becomes the position at enable, which the supervisor requires inside the
+    limits): its levels are checked from the first change after enable on."""
+    at = {t.name: j for j, t in enumerate(tunables)}
+    lo_j, hi_j = at["safety.position_min_m"], at["safety.position_max_m"]
+    offset_j = at["reference.offset_m"]
+    amplitude_j = at.get("reference.amplitude_m", -1)
+    rate_j = at.get("reference.rate_mps", -1)
+    watched = 0
+    for name, j in at.items():
+        if name.startswith("reference.") or name in ("safety.position_min_m",
+                                                     "safety.position_max_m"):
+            watched |= 1 << j
+
+    def judge(proposed: list[float], touched: int) -> tuple[int, int, float, float]:
+        lo, hi = proposed[lo_j], proposed[hi_j]
+        if not lo < hi:
+            return REFUSED_LIMITS, lo_j, lo, hi
+        if not touched & watched:
+            return _OK
+        base = reference.base_m
+        if not math.isfinite(base):
+            if loop.relative_reference:
+                return _OK
+            base = 0.0  # what the enable will set
+        low, high = reference_span(
+            reference, base, proposed[offset_j],
+            proposed[amplitude_j] if amplitude_j >= 0 else 0.0,
+            proposed[rate_j] if rate_j >= 0 else getattr(reference, "slope_mps", 0.0))
+        if high > hi:
+            return REFUSED_TARGET, hi_j, high, hi
+        if low < lo:
+            return REFUSED_TARGET, lo_j, low, lo
+        return _OK
+
+    return judge
 
 
 def _accessors(name: str, ctrl: Any, ref: Any, sup: Any, loop: Any) -> tuple[Any, Any]:

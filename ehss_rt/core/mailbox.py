@@ -6,6 +6,13 @@ descheduled (or killed) while holding it would stall the cycle. Here nothing is 
 plain memory, each field has one writer, and the loop's per-cycle cost is one byte read and
 one int compare.
 
+The loop is the judge of every change: it checks each value's range, refuses a limit that
+would loosen against the value it is using now (``Binding.tighten``), asks the run's
+``judge`` about rules across values (position limits in order, the reference's targets
+inside them), applies all or nothing, audits the outcome (applied or refused, with the
+reason) into the recording's event ring, and publishes the values it now uses in the block.
+What the console checked before is a courtesy.
+
 Layout (native byte order; every multi-byte field aligned)::
 
     byte 0      req_seq   uint8   written by the console, LAST, after the request's fields
@@ -14,20 +21,26 @@ Layout (native byte order; every multi-byte field aligned)::
     byte 64     entries   MAX_ENTRIES x (index float64, value float64)
     byte 576    who       WHO_BYTES of UTF-8 ("operator@127.0.0.1:40312")
     byte 1024   ack_seq   uint64  written by the loop, LAST, after the other ack fields
-    byte 1032   ack_status uint64 APPLIED | REFUSED_STATE | REFUSED_INVALID
+    byte 1032   ack_status uint64 APPLIED or a REFUSED_* code
     byte 1040   ack_cycle uint64  the cycle whose control step first used the new values
     byte 1048   ack_t_s   float64
     byte 1056   ack_old   MAX_ENTRIES x float64 (the values replaced)
+    byte 1312   ack_index uint64  a refusal: the tunable it names (its index; 2**64-1: none)
+    byte 1320   ack_asked float64 a refusal: the value asked for (a reference's target)
+    byte 1328   ack_live  float64 a refusal: the live value it was judged against
     byte 2048   state     uint64  the supervisor's state, written by the loop on a change
     byte 2056   start_ns  uint64  the loop's first deadline (CLOCK_MONOTONIC ns)
     byte 2064   period_ns uint64
     byte 2072   trip_len  uint64
     byte 2080   trip      TRIP_BYTES of UTF-8 (the latched trip, "kind: detail (cycle ...)")
+    byte 3072   live_seq  uint64  odd while the loop rewrites the values below
+    byte 3136   live      MAX_ENTRIES x float64: the value of each tunable the loop uses now
 
 The sequence number is one byte on purpose: reading it returns a cached small int, so the
 per-cycle poll allocates nothing. The console keeps at most one request in flight (it
 writes a new one only once ``ack_seq`` equals the last ``req_seq``), so wrapping at 256 is
-safe. Hand-over order relies on x86-64 store ordering, as the recorder's ring does.
+safe. Hand-over order relies on x86-64 store ordering, as the recorder's ring does: on any
+other machine the mailbox refuses to start.
 """
 
 from __future__ import annotations
@@ -38,11 +51,19 @@ import secrets
 import struct
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from multiprocessing import resource_tracker, shared_memory
 from typing import Any
 
+from ehss_rt.core.recorder_writer import (
+    EVENT_PARAM,
+    EVENT_REFUSED,
+    EVENT_STATE,
+    EVENT_TEXTS,
+    store_order_refusal,
+)
 from ehss_rt.core.safety import STATE_NAMES, STOPPING
+from ehss_rt.schema import ConfigError
 
 SIZE = 4096
 MAX_ENTRIES = 32
@@ -50,26 +71,71 @@ WHO_BYTES = 256
 TRIP_BYTES = 512
 REQ_SEQ, REQ_N, WHO_LEN, ENTRIES, WHO = 0, 8, 16, 64, 576
 ACK_SEQ, ACK_STATUS, ACK_CYCLE, ACK_T, ACK_OLD = 1024, 1032, 1040, 1048, 1056
+ACK_INDEX, ACK_ASKED, ACK_LIVE = 1312, 1320, 1328
 STATE, START_NS, PERIOD_NS, TRIP_LEN, TRIP = 2048, 2056, 2064, 2072, 2080
+LIVE_SEQ, LIVE = 3072, 3136
+NO_INDEX = (1 << 64) - 1
 
 APPLIED = 1
 REFUSED_STATE = 2  # tripped, stopping or done
-REFUSED_INVALID = 3  # the loop's own range check failed (the console should have caught it)
+REFUSED_INVALID = 3  # not a tunable, or out of its range
+REFUSED_LOOSEN = 4  # a limit would loosen against the value the loop uses now
+REFUSED_LIMITS = 5  # safety.position_min_m would not stay below safety.position_max_m
+REFUSED_TARGET = 6  # a reference target would lie outside the position limits
+REFUSED_AUDIT = 7  # the recording's event ring has no room to audit it
+# Why, in words: the audit's reason and the console's message both start from these.
+REFUSALS = {
+    REFUSED_STATE: "the loop is tripped, stopping or done",
+    REFUSED_INVALID: "not a tunable of this run, or out of its range",
+    REFUSED_LOOSEN: "would loosen the limit the loop is using; limits may only be tightened "
+                    "while live",
+    REFUSED_LIMITS: "safety.position_min_m must stay below safety.position_max_m",
+    REFUSED_TARGET: "the reference's target would lie outside the position limits",
+    REFUSED_AUDIT: "the recording's event ring is full (the writer is behind); try again",
+}
+_REASONS = {status: text.encode() for status, text in REFUSALS.items()}
+_STATE_BYTES = tuple(name.encode() for name in STATE_NAMES)
+_NAME_BYTES = EVENT_TEXTS[0][1]
 
 _U64 = struct.Struct("=Q")
 _F64 = struct.Struct("=d")
 _ENTRY = struct.Struct("=dd")
+_REFUSAL = struct.Struct("=Qdd")
+
+# judge(proposed values by tunable index, which indices change as a bit mask) ->
+# (APPLIED, 0, 0.0, 0.0) or (REFUSED_*, the tunable it names, asked, live).
+Judge = Callable[[list[float], int], tuple[int, int, float, float]]
 
 
 @dataclass
 class Binding:
-    """One tunable as the loop process sees it: how to read and write the live value."""
+    """One tunable as the loop process sees it: how to read and write the live value.
+    ``tighten``: -1 = may only decrease while live, +1 = may only increase, 0 = either."""
 
     name: str
     lo: float
     hi: float
     get: Callable[[], float]
     set: Callable[[float, float], None]  # (value, the cycle's t_s)
+    tighten: int = 0
+    name_bytes: bytes = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        raw = self.name.encode("utf-8")[:_NAME_BYTES]
+        self.name_bytes = raw.decode("utf-8", "ignore").encode("utf-8")  # whole characters
+
+
+class NoAudit:
+    """Before the recording is open: no room, so a change is refused rather than unaudited."""
+
+    def free(self) -> int:
+        return 0
+
+    def put(self, *args: Any) -> None:
+        return None
+
+    def publish(self) -> None:
+        return None
 
 
 def _attach(name: str) -> shared_memory.SharedMemory:
@@ -110,13 +176,21 @@ class NullMailbox:
 
 
 class Mailbox:
-    """The loop's end: created (and owned) by the loop process, polled once per cycle."""
+    """The loop's end: created (and owned) by the loop process, polled once per cycle.
+    ``audit`` is the recording's event ring (:class:`ehss_rt.core.recorder.AuditRing`), set
+    once the recording is open; ``judge`` checks rules that span several values."""
 
     def __init__(self, bindings: Sequence[Binding], supervisor: Any,
-                 event: Callable[[dict[str, Any]], None]) -> None:
+                 judge: Judge | None = None) -> None:
+        refusal = store_order_refusal("--console (the parameter mailbox)")
+        if refusal is not None:
+            raise ConfigError(refusal)
+        if len(bindings) > MAX_ENTRIES:
+            raise ValueError(f"at most {MAX_ENTRIES} tunables")
         self.bindings = list(bindings)
         self.supervisor = supervisor
-        self.event = event  # writes one audit event into the recording (never blocks)
+        self.judge = judge
+        self.audit: Any = NoAudit()
         name = f"ehsscon_{os.getpid()}_{secrets.token_hex(4)}"
         if sys.version_info >= (3, 13):
             self.shm = shared_memory.SharedMemory(name, create=True, size=SIZE,  # type: ignore
@@ -132,6 +206,8 @@ class Mailbox:
         self.seen_seq = 0
         self.state_seen = supervisor.state
         _U64.pack_into(self.buf, STATE, supervisor.state)
+        self.values = [b.get() for b in self.bindings]  # as published in the block
+        self._publish(range(len(self.bindings)))
 
     def started(self, start_ns: int, period_ns: int) -> None:
         _U64.pack_into(self.buf, START_NS, start_ns)
@@ -148,44 +224,76 @@ class Mailbox:
             self._state_changed(k, t_s)
         return self.seen_seq, self.state_seen
 
+    def _publish(self, indices: Any) -> None:
+        """The values the loop uses now, for the console: a sequence count around them (odd
+        while rewriting), so a reader never takes a half-written set."""
+        buf, values = self.buf, self.values
+        seq = _U64.unpack_from(buf, LIVE_SEQ)[0]
+        _U64.pack_into(buf, LIVE_SEQ, seq + 1)
+        for j in indices:
+            _F64.pack_into(buf, LIVE + 8 * j, values[j])
+        _U64.pack_into(buf, LIVE_SEQ, seq + 2)
+
+    def _judge(self, n: int) -> tuple[int, int, float, float, list[tuple[int, float]]]:
+        """(status, tunable index, asked, live, the entries) of the request in the block."""
+        buf, bindings = self.buf, self.bindings
+        if not 0 < n <= MAX_ENTRIES:
+            return REFUSED_INVALID, NO_INDEX, float(n), math.nan, []
+        if self.supervisor.state >= STOPPING or self.audit.free() < n:
+            status = REFUSED_STATE if self.supervisor.state >= STOPPING else REFUSED_AUDIT
+            index, value = _ENTRY.unpack_from(buf, ENTRIES)  # the audit names the first one
+            j = int(index) if math.isfinite(index) and 0 <= index < len(bindings) else -1
+            if j < 0:
+                return status, NO_INDEX, value, math.nan, []
+            return status, j, value, bindings[j].get(), []
+        proposed = self.values.copy()
+        entries: list[tuple[int, float]] = []
+        touched = 0
+        for i in range(n):
+            index, value = _ENTRY.unpack_from(buf, ENTRIES + 16 * i)
+            j = int(index) if math.isfinite(index) else -1
+            if not 0 <= j < len(bindings):
+                return REFUSED_INVALID, NO_INDEX, index, math.nan, []
+            b = bindings[j]
+            if not b.lo <= value <= b.hi:  # also false for NaN
+                return REFUSED_INVALID, j, value, b.get(), []
+            now = b.get()  # what the loop uses now, not what anybody cached
+            if (b.tighten < 0 and value > now) or (b.tighten > 0 and value < now):
+                return REFUSED_LOOSEN, j, value, now, []
+            proposed[j] = value
+            touched |= 1 << j
+            entries.append((j, value))
+        if self.judge is not None:
+            status, j, asked, live = self.judge(proposed, touched)
+            if status != APPLIED:
+                return status, j, asked, live, []
+        return APPLIED, NO_INDEX, 0.0, 0.0, entries
+
     def _apply(self, seq: int, k: int, t_s: float) -> None:
-        buf = self.buf
+        buf, bindings, audit = self.buf, self.bindings, self.audit
         n = _U64.unpack_from(buf, REQ_N)[0]
-        who_len = min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])
-        who = bytes(buf[WHO:WHO + who_len]).decode("utf-8", "replace")
-        status = APPLIED
-        entries: list[tuple[Binding, float]] = []
-        if self.supervisor.state >= STOPPING:
-            status = REFUSED_STATE
-        elif not 0 < n <= MAX_ENTRIES:
-            status = REFUSED_INVALID
-        else:
-            for i in range(n):
-                index, value = _ENTRY.unpack_from(buf, ENTRIES + 16 * i)
-                j = int(index) if math.isfinite(index) else -1
-                if not 0 <= j < len(self.bindings):
-                    status = REFUSED_INVALID
-                    break
-                b = self.bindings[j]
-                if not b.lo <= value <= b.hi:  # also false for NaN
-                    status = REFUSED_INVALID
-                    break
-                entries.append((b, value))
-        if status != APPLIED:
-            entries = []  # all or nothing
-        olds = [b.get() for b, _ in entries]
-        if entries:
-            for b, value in entries:  # all of them before this cycle's control step
-                b.set(value, t_s)
-        for i, old in enumerate(olds):
+        who = buf[WHO:WHO + min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])]
+        status, index, asked, live, entries = self._judge(n)
+        values = self.values
+        for i, (j, value) in enumerate(entries):  # all of them before this cycle's control
+            b = bindings[j]
+            old = b.get()
+            b.set(value, t_s)
+            values[j] = b.get()
             _F64.pack_into(buf, ACK_OLD + 8 * i, old)
+            audit.put(EVENT_PARAM, k, t_s, old, values[j], b.name_bytes, who)
+        if entries:
+            self._publish([j for j, _ in entries])
+        elif audit.free() > 0:  # a refusal is audited too (not when there is no room)
+            name = bindings[index].name_bytes if index < len(bindings) else b""
+            audit.put(EVENT_REFUSED, k, t_s, live, asked, name, who, extra=_REASONS[status])
+        audit.publish()
+        _REFUSAL.pack_into(buf, ACK_INDEX, index, asked, live)
         _U64.pack_into(buf, ACK_STATUS, status)
         _U64.pack_into(buf, ACK_CYCLE, k)
         _F64.pack_into(buf, ACK_T, t_s)
         _U64.pack_into(buf, ACK_SEQ, seq)  # last: the console reads the fields above after it
-        for (b, value), old in zip(entries, olds, strict=True):
-            self.event({"kind": "param", "cycle": k, "t_s": t_s, "name": b.name, "old": old,
-                        "new": value, "who": who})
+        who.release()
 
     def _state_changed(self, k: int, t_s: float) -> None:
         sup = self.supervisor
@@ -197,12 +305,10 @@ class Mailbox:
         self.buf[TRIP:TRIP + len(raw)] = raw
         _U64.pack_into(self.buf, TRIP_LEN, len(raw))
         _U64.pack_into(self.buf, STATE, new)
-        event: dict[str, Any] = {"kind": "state", "cycle": k, "t_s": t_s, "name": "state",
-                                 "old": STATE_NAMES[old], "new": STATE_NAMES[new],
-                                 "who": "loop"}
-        if detail:
-            event["detail"] = detail
-        self.event(event)
+        if self.audit.free() > 0:
+            self.audit.put(EVENT_STATE, k, t_s, float(old), float(new), b"state", b"loop",
+                           _STATE_BYTES[old], _STATE_BYTES[new], raw)
+            self.audit.publish()
 
     def close(self) -> None:
         self.view.release()
@@ -247,10 +353,25 @@ class MailboxClient:
 
     def ack(self, n: int) -> dict[str, Any]:
         buf = self.buf
+        index, asked, live = _REFUSAL.unpack_from(buf, ACK_INDEX)
         return {"status": int(_U64.unpack_from(buf, ACK_STATUS)[0]),
                 "cycle": int(_U64.unpack_from(buf, ACK_CYCLE)[0]),
                 "t_s": _F64.unpack_from(buf, ACK_T)[0],
-                "old": [_F64.unpack_from(buf, ACK_OLD + 8 * i)[0] for i in range(n)]}
+                "old": [_F64.unpack_from(buf, ACK_OLD + 8 * i)[0] for i in range(n)],
+                "index": None if index == NO_INDEX else int(index), "asked": asked,
+                "live": live}
+
+    def live_values(self, n: int) -> list[float]:
+        """The first ``n`` tunables' values as the loop uses them now (a consistent set)."""
+        buf = self.buf
+        for _ in range(100_000):
+            before = _U64.unpack_from(buf, LIVE_SEQ)[0]
+            if before % 2 == 0:
+                values = [_F64.unpack_from(buf, LIVE + 8 * j)[0] for j in range(n)]
+                if _U64.unpack_from(buf, LIVE_SEQ)[0] == before:
+                    return values
+            os.sched_yield()  # the loop is inside its rewrite: a few microseconds
+        raise TimeoutError("the loop stopped inside an update of its live values")
 
     def loop_status(self) -> dict[str, Any]:
         buf = self.buf

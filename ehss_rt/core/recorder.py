@@ -56,7 +56,6 @@ import dataclasses
 import enum
 import json
 import logging
-import math
 import os
 import secrets
 import select
@@ -73,15 +72,23 @@ import numpy as np
 
 from ehss_rt.core.recorder_writer import (
     CONTROL_BYTES,
+    EV_HEAD_INDEX,
+    EV_TAIL_INDEX,
+    EVENT_BYTES,
+    EVENT_HEAD,
+    EVENT_SLOTS,
+    EVENT_TEXTS,
     FLUSH_INTERVAL_S,
     HEAD_INDEX,
     READY,
     RING_OFFSET,
     TAIL_INDEX,
+    store_order_refusal,
 )
+from ehss_rt.schema import ConfigError
 
-__all__ = ["MAGIC", "NullRecorder", "Recorder", "RunRecorder", "column", "encode_header",
-           "events_path", "read_events", "read_header", "read_recording"]
+__all__ = ["MAGIC", "AuditRing", "NullRecorder", "Recorder", "RunRecorder", "column",
+           "encode_header", "events_path", "read_events", "read_header", "read_recording"]
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +113,6 @@ class RunRecorder(Protocol):
     def open(self) -> RunRecorder: ...
     def append(self, *values: float) -> None: ...
     def appender(self) -> Callable[..., None]: ...
-    def event(self, event: dict[str, Any]) -> None: ...
     def close(self) -> int: ...
 
 
@@ -186,13 +192,6 @@ def events_path(path: str | Path) -> Path:
     return path.with_name(path.name + ".events")
 
 
-def dumps_event(event: dict[str, Any]) -> bytes:
-    """One event as a JSON line (non-finite numbers as null: the file stays strict JSON)."""
-    clean = {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
-             for k, v in event.items()}
-    return (json.dumps(clean, separators=(",", ":")) + "\n").encode("utf-8")
-
-
 def read_events(path: str | Path) -> list[dict[str, Any]]:
     """The events of a recording (live parameter changes, state changes), oldest first; a
     last line cut short by a kill is ignored. No event stream: an empty list."""
@@ -251,6 +250,52 @@ def _make_appender(rec: Recorder, pack_into: Callable[..., None], ring: memoryvi
     return fn
 
 
+class AuditRing:
+    """The loop's end of the recording's event ring: fixed binary records (raw numbers and
+    pre-encoded text) that the writer formats (:func:`ehss_rt.core.recorder_writer.format_event`).
+
+    ``put`` packs one record into the next slot, ``publish`` makes all put so far visible to
+    the writer with one counter store (the records first, the counter last, as for rows).
+    The caller checks ``free()`` first (a change is refused rather than left unaudited) and
+    gives texts that fit their fields (:data:`EVENT_TEXTS`); nothing here blocks, formats
+    or allocates beyond the slice objects of the copies."""
+
+    def __init__(self, ctrl: memoryview, events: memoryview) -> None:
+        self.ctrl, self.events = ctrl, events
+        self.head = ctrl[EV_HEAD_INDEX]
+        self.tail = ctrl[EV_TAIL_INDEX]
+        (self._name, _), (self._who, _), (self._old, _), (self._new, _), (self._extra, _) = (
+            EVENT_TEXTS)
+
+    def free(self) -> int:
+        self.tail = self.ctrl[EV_TAIL_INDEX]
+        return EVENT_SLOTS - (self.head - self.tail)
+
+    def put(self, kind: int, cycle: int, t_s: float, old: float, new: float, name: bytes,
+            who: bytes | memoryview, old_text: bytes = b"", new_text: bytes = b"",
+            extra: bytes = b"") -> None:
+        events = self.events
+        at = (self.head % EVENT_SLOTS) * EVENT_BYTES
+        EVENT_HEAD.pack_into(events, at, kind, cycle, t_s, old, new, len(name), len(who),
+                             len(old_text), len(new_text), len(extra))
+        o = at + self._name
+        events[o:o + len(name)] = name
+        o = at + self._who
+        events[o:o + len(who)] = who
+        if old_text:
+            o = at + self._old
+            events[o:o + len(old_text)] = old_text
+            o = at + self._new
+            events[o:o + len(new_text)] = new_text
+        if extra:
+            o = at + self._extra
+            events[o:o + len(extra)] = extra
+        self.head += 1
+
+    def publish(self) -> None:
+        self.ctrl[EV_HEAD_INDEX] = self.head
+
+
 class Recorder:
     """Records one row of floats per control cycle to ``path`` through a writer process.
 
@@ -273,6 +318,9 @@ class Recorder:
     def __init__(self, path: str | Path, columns: Sequence[str], header: dict[str, Any],
                  ring_seconds: float = 20.0, rate_hz: float = 1000.0, *,
                  overwrite: bool = False, fsync_interval_s: float = 0.0) -> None:
+        refusal = store_order_refusal("the recorder's ring")
+        if refusal is not None:
+            raise ConfigError(refusal)
         columns = list(columns)
         if not columns or not all(isinstance(c, str) for c in columns):
             raise ValueError("columns must be a non-empty sequence of str")
@@ -292,13 +340,13 @@ class Recorder:
         self.overflows = 0
         self.rows_written: int | None = None  # set by close()
         self.writer_returncode: int | None = None  # set by close()
-        self.events_lost = 0
-        self._events_pending: list[bytes] = []
+        self.audit: AuditRing | None = None  # the event ring's producer end, while open
         self._tail = _CLOSED_TAIL
         self._struct = struct.Struct(f"<{len(columns)}d")
         self._shm: shared_memory.SharedMemory | None = None
         self._ctrl: memoryview | None = None
         self._ring: memoryview | None = None
+        self._events: memoryview | None = None
         self._proc: subprocess.Popen[bytes] | None = None
         self._shm_name_ours = False  # True until the writer has unlinked the shm name
         self._data_offset = 0
@@ -333,34 +381,6 @@ class Recorder:
             raise RuntimeError("appender() needs an open recorder")
         return self.__dict__["append"]
 
-    def event(self, event: dict[str, Any]) -> None:
-        """Hand one event (a dict of JSON values) to the writer, which appends it to
-        :func:`events_path`. Never blocks: the line goes down the writer's stdin pipe,
-        set non-blocking; if the pipe is full, it waits in memory for the next call or
-        ``close()``. For rare events only (a live change): it formats JSON in the caller."""
-        self._events_pending.append(dumps_event(event))
-        self._flush_events()
-
-    def _flush_events(self) -> None:
-        proc = self._proc
-        if proc is None or proc.stdin is None or proc.stdin.closed:
-            return
-        fd = proc.stdin.fileno()
-        while self._events_pending:
-            line = self._events_pending[0]
-            try:
-                sent = os.write(fd, line)  # <= PIPE_BUF: all or nothing
-            except BlockingIOError:
-                return
-            except OSError:  # the writer is gone: nothing can take it any more
-                self.events_lost += len(self._events_pending)
-                self._events_pending.clear()
-                return
-            if sent != len(line):  # never for a line <= PIPE_BUF; keep the rest
-                self._events_pending[0] = line[sent:]
-                return
-            self._events_pending.pop(0)
-
     # -- lifecycle ------------------------------------------------------------------------
 
     @property
@@ -388,6 +408,7 @@ class Recorder:
                 self.path.unlink()
             self._state = "closed"
             raise
+        self.audit = AuditRing(self._ctrl, self._events)  # type: ignore[arg-type]
         self.append = _make_appender(  # type: ignore[method-assign]
             self, self._struct.pack_into, self._ring, self._ctrl,  # type: ignore[arg-type]
             self.nslots, self.row_bytes)
@@ -410,6 +431,7 @@ class Recorder:
             end = min(size, start + len(zeros))
             shm.buf[start:end] = zeros[:end - start]
         self._ctrl = shm.buf[:CONTROL_BYTES].cast("Q")
+        self._events = shm.buf[CONTROL_BYTES:RING_OFFSET]
         self._ring = shm.buf[RING_OFFSET:size]
         env = dict(os.environ)
         root = Path(__file__).resolve().parent.parent
@@ -443,8 +465,6 @@ class Recorder:
         if got != READY:
             raise RuntimeError(f"recorder writer: unexpected handshake {got!r}")
         self._proc.stdout.close()  # the writer never writes there again
-        assert self._proc.stdin is not None
-        os.set_blocking(self._proc.stdin.fileno(), False)  # event() must never block
         self._shm_name_ours = False  # the writer has unlinked it
         if sys.version_info < (3, 13):
             # ... so our resource tracker must not try to unlink it (and warn) at exit.
@@ -474,11 +494,8 @@ class Recorder:
 
     def _teardown(self) -> None:
         proc, shm = self._proc, self._shm
+        self.audit = None
         if proc is not None:
-            if proc.stdin is not None and not proc.stdin.closed and self._events_pending:
-                with contextlib.suppress(OSError):  # the run is over: now it may wait
-                    os.set_blocking(proc.stdin.fileno(), True)
-                self._flush_events()
             if proc.stdin is not None:
                 with contextlib.suppress(OSError):
                     proc.stdin.close()  # EOF: the writer drains everything published and exits
@@ -491,10 +508,10 @@ class Recorder:
                 self.writer_returncode = proc.wait()
             if proc.stdout is not None and not proc.stdout.closed:
                 proc.stdout.close()
-        for view in (self._ring, self._ctrl):
+        for view in (self._ring, self._events, self._ctrl):
             if view is not None:
                 view.release()  # also invalidates the copies held by compiled appenders
-        self._ring = self._ctrl = None
+        self._ring = self._events = self._ctrl = None
         if shm is not None:
             shm.close()
             if self._shm_name_ours:  # the writer died or hung before unlinking it
@@ -542,9 +559,6 @@ class NullRecorder:
 
     def appender(self) -> Callable[..., None]:
         return _drop
-
-    def event(self, event: dict[str, Any]) -> None:
-        return None
 
     def close(self) -> int:
         self.rows_written = 0

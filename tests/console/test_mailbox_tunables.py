@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 
 import pytest
 from hypothesis import given, settings
@@ -35,12 +36,36 @@ class FakeSupervisor:
         self.trip = None
 
 
-def _mailbox(values: dict[str, float]):
-    events: list[dict] = []
-    sup = FakeSupervisor()
-    bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
-                        (lambda v, t, n=name: values.__setitem__(n, v))) for name in values]
-    return Mailbox(bindings, sup, events.append), sup, events
+class Audited:
+    """A mailbox whose audit goes into a real recording (its writer process formats the
+    events); ``events()`` closes the recording and reads them back."""
+
+    def __init__(self, tmp_path, values: dict[str, float], tighten: dict[str, int] | None = None,
+                 judge=None) -> None:
+        from ehss_rt.core.recorder import Recorder
+
+        self.sup = FakeSupervisor()
+        bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
+                            (lambda v, t, n=name: values.__setitem__(n, v)),
+                            (tighten or {}).get(name, 0)) for name in values]
+        self.box = Mailbox(bindings, self.sup, judge)
+        self.path = tmp_path / "audit.ehrec"
+        self.rec = Recorder(self.path, ["t_s"], {}, rate_hz=100.0).open()
+        self.box.audit = self.rec.audit
+
+    def events(self) -> list[dict]:
+        self.rec.close()
+        with open(str(self.path) + ".events") as f:
+            return [json.loads(line) for line in f]
+
+    def close(self) -> None:
+        self.rec.close()
+        self.box.close()
+
+
+def _mailbox(values: dict[str, float], tmp_path):
+    a = Audited(tmp_path, values)
+    return a.box, a.sup, a
 
 
 def _status(buf) -> tuple[int, int, int]:
@@ -48,9 +73,9 @@ def _status(buf) -> tuple[int, int, int]:
             struct.unpack_from("=Q", buf, ACK_CYCLE)[0])
 
 
-def test_request_applied_atomically_at_the_boundary_and_acknowledged():
+def test_request_applied_atomically_at_the_boundary_and_acknowledged(tmp_path):
     values = {"a": 1.0, "b": 2.0}
-    box, sup, events = _mailbox(values)
+    box, sup, audited = _mailbox(values, tmp_path)
     client = MailboxClient(box.name)
     try:
         seen, state = box.view[0], sup.state
@@ -61,8 +86,7 @@ def test_request_applied_atomically_at_the_boundary_and_acknowledged():
         assert seen == seq and values == {"a": 3.0, "b": 4.0}
         assert _status(box.buf) == (seq, APPLIED, 7) and not client.busy()
         assert client.ack(2)["old"] == [1.0, 2.0]
-        assert [(e["name"], e["old"], e["new"], e["cycle"]) for e in events] == [
-            ("a", 1.0, 3.0, 7), ("b", 2.0, 4.0, 7)]
+        assert client.live_values(2) == [3.0, 4.0]
         # out of the loop's own range (the console should have refused it): nothing applied
         seq = client.submit([(0, 5.0), (1, 11.0)], "x")
         box.service(8, 0.008, sup.state)
@@ -75,14 +99,23 @@ def test_request_applied_atomically_at_the_boundary_and_acknowledged():
             seq = client.submit([(0, float(i % 10))], "x")
             seen, state = box.service(10 + i, 0.0, sup.state)
             assert seen == seq == box.view[0] and values["a"] == float(i % 10)
+            if i % 100 == 99:  # the writer drains the event ring every 20 ms
+                time.sleep(0.1)
+        events = audited.events()
+        assert [(e["kind"], e["name"], e["old"], e["new"], e["cycle"], e["who"])
+                for e in events[:2]] == [("param", "a", 1.0, 3.0, 7, "op@127.0.0.1:1"),
+                                         ("param", "b", 2.0, 4.0, 7, "op@127.0.0.1:1")]
+        assert [(e["kind"], e["cycle"]) for e in events[2:4]] == [("param_refused", 8),
+                                                                 ("param_refused", 9)]
+        assert len(events) == 4 + 300 and all(e["kind"] == "param" for e in events[4:])
     finally:
         client.close()
-        box.close()
+        audited.close()
 
 
-def test_refused_while_tripped_and_the_trip_published():
+def test_refused_while_tripped_and_the_trip_published(tmp_path):
     values = {"a": 1.0}
-    box, sup, events = _mailbox(values)
+    box, sup, audited = _mailbox(values, tmp_path)
     client = MailboxClient(box.name)
     try:
         sup.state = RUNNING
@@ -93,10 +126,15 @@ def test_refused_while_tripped_and_the_trip_published():
         box.service(21, 0.021, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_STATE) and values["a"] == 1.0
         assert client.loop_status()["trip"].startswith("position_limit")
+        events = audited.events()
         assert [e["new"] for e in events if e["kind"] == "state"] == ["running", "tripped"]
+        assert [e.get("detail") for e in events if e["kind"] == "state"] == [None, sup.trip]
+        refused = [e for e in events if e["kind"] == "param_refused"]
+        assert [(e["name"], e["new"], e["old"]) for e in refused] == [("a", 2.0, 1.0)]
+        assert "tripped" in refused[0]["reason"]
     finally:
         client.close()
-        box.close()
+        audited.close()
 
 
 def _tunables():
@@ -261,8 +299,8 @@ def test_a_recording_written_again_starts_a_new_event_stream(tmp_path):
     for run in range(2):
         rec = Recorder(path, ["t_s", "cycle"], {}, rate_hz=100.0, overwrite=True).open()
         rec.append(0.0, 0.0)
-        rec.event({"kind": "param", "cycle": 0, "t_s": 0.0, "name": "x", "old": run,
-                   "new": run + 1, "who": "test"})
+        rec.audit.put(1, 0, 0.0, float(run), run + 1.0, b"x", b"test")
+        rec.audit.publish()
         assert rec.close() == 1
         assert [e["old"] for e in read_events(path)] == [run]
     assert events_path(path).name == "r.ehrec.events"
