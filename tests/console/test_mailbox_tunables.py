@@ -326,3 +326,59 @@ def test_a_live_command_limit_reaches_the_laws_anti_windup():
     for _ in range(50):
         assert abs(law.step(0.1, 0.099)) <= 5.0
     assert law.sta.v == 7.0
+
+
+def test_the_loops_judge_keeps_the_references_levels_inside_the_live_limits(tmp_path):
+    """make_judge on a live step and supervisor limits, through the loop's end of the mailbox
+    (the console's check bypassed): base 0.1 m (set at enable) + offset + amplitude beyond
+    0.295 m is refused naming safety.position_max_m; lowering the high limit below a target
+    already set, or the low limit above the base, likewise; the limits may not cross."""
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import bind, make_judge
+    from ehss_rt.core.mailbox import REFUSED_LIMITS, REFUSED_TARGET
+    from ehss_rt.reference import Step
+
+    cfg = load_config(None)
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    tunables = declared(cfg, resolved)
+    step = Step(0.1, 0.0, 0.0)
+    step.base_m = 0.1
+    sup = SimpleNamespace(state=RUNNING, trip=None, u_max=10.0, pos_min=0.005, pos_max=0.295,
+                          vel_max=0.5)
+    law = StaDo(4.7, 0.01, 1e-3, u_max_v=10.0, b0=0.0078)
+    loop = SimpleNamespace(relative_reference=True, t_enable_s=0.0)
+    box = Mailbox(bind(tunables, law, step, sup, loop), sup, make_judge(tunables, step, loop))
+    rec_path = tmp_path / "r.ehrec"
+    from ehss_rt.core.recorder import Recorder
+
+    rec = Recorder(rec_path, ["t_s"], {}, rate_hz=100.0).open()
+    box.audit = rec.audit
+    client = MailboxClient(box.name)
+    at = {t.name: j for j, t in enumerate(tunables)}
+    try:
+        def change(**values):
+            client.submit([(at[k.replace("__", ".")], v) for k, v in values.items()], "x")
+            box.service(1, 0.0, RUNNING)
+            return client.ack(len(values))
+
+        ack = change(reference__amplitude_m=0.2)  # 0.1 + 0.2 = 0.3 > 0.295
+        assert ack["status"] == REFUSED_TARGET and step.amplitude_m == 0.1
+        assert tunables[ack["index"]].name == "safety.position_max_m"
+        assert ack["asked"] == pytest.approx(0.3) and ack["live"] == 0.295
+        ack = change(reference__amplitude_m=0.15, reference__offset_m=0.05)
+        assert ack["status"] == REFUSED_TARGET and step.offset_m == 0.0
+        assert change(reference__amplitude_m=0.19)["status"] == APPLIED  # 0.29 m
+        ack = change(safety__position_max_m=0.25)  # below the 0.29 m target now set
+        assert ack["status"] == REFUSED_TARGET and sup.pos_max == 0.295
+        ack = change(safety__position_min_m=0.12)  # above the base level 0.1 m
+        assert ack["status"] == REFUSED_TARGET and sup.pos_min == 0.005
+        assert tunables[ack["index"]].name == "safety.position_min_m"
+        ack = change(safety__position_min_m=0.25, safety__position_max_m=0.24)
+        assert ack["status"] == REFUSED_LIMITS and (sup.pos_min, sup.pos_max) == (0.005, 0.295)
+        assert change(safety__position_max_m=0.292)["status"] == APPLIED  # above 0.29 m
+        assert client.live_values(len(tunables))[at["safety.position_max_m"]] == 0.292
+    finally:
+        client.close()
+        rec.close()
+        box.close()
