@@ -1,7 +1,9 @@
-"""Console benchmark: what the console and a browser cost the loop, and how fresh the page is.
+"""Console benchmark: what the console, a browser and live changes cost the loop.
 
     python tools/bench_console.py [--seconds 10] [--repeats 3] [--rate 1000] [--screenshot PNG]
+    python tools/bench_console.py --parts change,storm [--seconds 10] [--repeats 3]
 
+``--parts browser`` (the default):
 Alternating runs in one invocation (off, on, off, on, ...), so both modes see the same
 machine load: each run is ``ehss-rt run`` on the real clock; "on" adds ``--console`` and a
 headless Chromium (Debian's, through its chromedriver) showing the page. Figures:
@@ -15,12 +17,26 @@ headless Chromium (Debian's, through its chromedriver) showing the page. Figures
 - change -> applied, in cycles: the cycle that first used a new gain minus the cycle that was
   running when the console wrote it to the mailbox (goal <= 2).
 
+``--parts change``: the cost of the cycle that applies a change, against the cycles without
+one in the same run: per change, the applied cycle's TET minus the median TET of the 200
+cycles before it; medians over 40 changes of one value (``controller.sta.k1``) and 40 of
+every tunable at once (limits and the reference at their live values: valid, not loosened).
+
+``--parts storm``: one run of quiet, storm, quiet (``--seconds`` each after the warm-up); in
+the storm 4 client threads post valid gain changes back to back as fast as the console takes
+them (hundreds a second). Each request goes out from its own loopback source address
+(127.0.0.2..), so the console's per-address write limit of 5/s does not throttle the storm;
+all send one ``X-Console-Client`` (one operator). Figure: TET p99 in the storm over TET p99
+in the quiet windows of the same run (goal <= 1.1x), and the changes applied per second.
+
 Prints one JSON object. On a shared VM the figures are noisy: compare ratios from one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
+import itertools
 import json
 import os
 import platform
@@ -150,13 +166,181 @@ def one_run(tmp: Path, i: int, seconds: float, rate: float, console: bool,
     return out
 
 
+def _live_run(tmp: Path, i: int, duration_s: float, rate: float
+              ) -> tuple[subprocess.Popen[str], str, Path]:
+    """``ehss-rt run --console`` with the token from the environment; (process, url, rec)."""
+    rec = tmp / f"run{i}.ehrec"
+    cmd = [sys.executable, "-m", "ehss_rt.cli", "run", "--duration", str(duration_s),
+           "--json", "--quiet", "--no-plot", "--record", str(rec),
+           "--set", f"loop.rate_hz={rate}", "--set", "loop.overrun_max_total=1000000",
+           "--set", "loop.overrun_max_consecutive=100000", "--console", "127.0.0.1:0"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "EHSS_RT_CONSOLE_TOKEN": SECRET})
+    assert proc.stderr is not None
+    for line in proc.stderr:
+        m = re.search(r"console: (http://\S+)", line)
+        if m:
+            threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep it drained
+            return proc, m.group(1).rstrip("/"), rec
+    raise RuntimeError(f"no console URL; exit status {proc.wait()}")
+
+
+def _post_from(url: str, body: dict[str, Any], source: str) -> tuple[int, dict[str, Any]]:
+    host, port = url.split("//")[1].split(":")
+    conn = http.client.HTTPConnection(host, int(port), timeout=30, source_address=(source, 0))
+    try:
+        conn.request("POST", "/api/params", json.dumps(body),
+                     {"Authorization": f"Bearer {SECRET}", "X-Console-Client": "bench"})
+        r = conn.getresponse()
+        return r.status, json.loads(r.read())
+    finally:
+        conn.close()
+
+
+def _wait_running(url: str, t_s: float) -> None:
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        with urllib.request.urlopen(url + "/api/status", timeout=30) as r:
+            status = json.loads(r.read())
+        if status["state"] == "running" and (status["t_s"] or 0.0) >= t_s:
+            return
+        time.sleep(0.05)
+    raise RuntimeError("the run did not reach running")
+
+
+def _finish(proc: subprocess.Popen[str], rec: Path) -> tuple[dict[str, Any], np.ndarray]:
+    """Stop the run; (the recording's header, its rows)."""
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=120)
+    return read_recording(rec)
+
+
+def change_run(tmp: Path, i: int, rate: float, n_changes: int) -> dict[str, Any]:
+    proc, url, rec = _live_run(tmp, i, WARMUP_S + 2.0 * n_changes * 0.25 + 30.0, rate)
+    sources = (f"127.0.0.{2 + j}" for j in itertools.count())
+    try:
+        _wait_running(url, 2.0)
+        with urllib.request.urlopen(url + "/api/params", timeout=30) as r:
+            params = json.loads(r.read())["params"]
+        every = {name: p["value"] for name, p in params.items()}
+        cycles: dict[str, list[int]] = {"one": [], "all": []}
+        for k in range(2 * n_changes):
+            part = "one" if k % 2 == 0 else "all"
+            k1 = 4.7 if k % 4 < 2 else 4.8
+            body = {"controller.sta.k1": k1} if part == "one" else {**every,
+                                                                    "controller.sta.k1": k1}
+            status, ack = _post_from(url, body, next(sources))
+            if status != 200:
+                raise RuntimeError(f"change refused: {status} {ack}")
+            cycles[part].append(ack["applied_cycle"])
+            time.sleep(0.25)
+    finally:
+        header, data = _finish(proc, rec)
+    cycle = column(data, header, "cycle").astype(int)
+    row_of = {c: r for r, c in enumerate(cycle)}
+    out: dict[str, Any] = {"tunables": len(every)}
+    # read_us: the change is applied at the top of the cycle, inside its read phase
+    for name in ("tet_us", "read_us"):
+        values = column(data, header, name)
+        for part, applied in cycles.items():
+            extra = []
+            for c in applied:
+                r = row_of.get(c)
+                if r is None or r < 200:
+                    continue
+                extra.append(float(values[r] - np.median(values[r - 200:r])))
+            out[f"{part}_{name}"] = extra
+    return out
+
+
+def storm_run(tmp: Path, i: int, rate: float, seconds: float, clients: int = 4
+              ) -> dict[str, Any]:
+    proc, url, rec = _live_run(tmp, i, WARMUP_S + 3 * seconds + 30.0, rate)
+    applied: list[int] = []
+    refused: dict[int, int] = {}
+    try:
+        _wait_running(url, WARMUP_S)
+        with urllib.request.urlopen(url + "/api/status", timeout=30) as r:
+            t0 = json.loads(r.read())["t_s"]
+        time.sleep(seconds)  # quiet
+        stop = time.monotonic() + seconds
+        counter = itertools.count()
+
+        def client(c: int) -> None:
+            for n in itertools.count():
+                if time.monotonic() >= stop:
+                    return
+                source = f"127.0.{1 + c}.{2 + next(counter) % 250}"
+                status, ack = _post_from(url, {"controller.sta.k1": 4.6 + 0.01 * (n % 20)},
+                                         source)
+                if status == 200:
+                    applied.append(ack["applied_cycle"])
+                else:
+                    refused[status] = refused.get(status, 0) + 1
+
+        threads = [threading.Thread(target=client, args=(c,)) for c in range(clients)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        time.sleep(seconds)  # quiet again
+    finally:
+        header, data = _finish(proc, rec)
+    cycle = column(data, header, "cycle")
+    tet = column(data, header, "tet_us")
+    first, last = min(applied), max(applied)
+    in_storm = (cycle >= first) & (cycle <= last)
+    quiet = ((cycle >= t0 * rate) & (cycle < first)) | (cycle > last)
+    storm_s = (last - first) / rate
+    return {"storm_tet_p99_us": float(np.percentile(tet[in_storm], 99)),
+            "quiet_tet_p99_us": float(np.percentile(tet[quiet], 99)),
+            "storm_tet_p50_us": float(np.percentile(tet[in_storm], 50)),
+            "quiet_tet_p50_us": float(np.percentile(tet[quiet], 50)),
+            "changes_per_s": len(applied) / storm_s if storm_s > 0 else None,
+            "changes": len(applied), "refused": refused}
+
+
+def _spread(values: list[float]) -> dict[str, Any]:
+    return {"median": statistics.median(values), "p10": _percentile(values, 0.1),
+            "p90": _percentile(values, 0.9), "n": len(values)}
+
+
+def changes_main(a: argparse.Namespace, parts: set[str]) -> dict[str, Any]:
+    result: dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d %H:%M"), "machine": f"{platform.node()} "
+        f"({os.cpu_count()} CPUs, Python {platform.python_version()})", "rate_hz": a.rate,
+        "load_average": os.getloadavg()}
+    with tempfile.TemporaryDirectory() as tmp:
+        if "change" in parts:
+            runs = [change_run(Path(tmp), r, a.rate, 40) for r in range(a.repeats)]
+            result["tunables"] = runs[0]["tunables"]
+            for name in ("tet_us", "read_us"):
+                result[f"change_extra_{name}"] = {
+                    part: {**_spread([x for r in runs for x in r[f"{part}_{name}"]]),
+                           "run_medians": [statistics.median(r[f"{part}_{name}"])
+                                           for r in runs]}
+                    for part in ("one", "all")}
+        if "storm" in parts:
+            runs = [storm_run(Path(tmp), 100 + r, a.rate, a.seconds) for r in range(a.repeats)]
+            ratios = [r["storm_tet_p99_us"] / r["quiet_tet_p99_us"] for r in runs]
+            result["storm"] = {"tet_p99_ratio_median": statistics.median(ratios),
+                               "ratios": ratios, "runs": runs}
+    return result
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seconds", type=float, default=10.0)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--screenshot", metavar="PNG", help="save the page of the last run")
+    p.add_argument("--parts", default="browser", help="browser, change, storm (comma list)")
     a = p.parse_args()
+    parts = set(a.parts.split(","))
+    if parts & {"change", "storm"}:
+        print(json.dumps(changes_main(a, parts), indent=2))
+        if "browser" not in parts:
+            return 0
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(a.repeats):
