@@ -17,10 +17,12 @@ headless Chromium (Debian's, through its chromedriver) showing the page. Figures
 - change -> applied, in cycles: the cycle that first used a new gain minus the cycle that was
   running when the console wrote it to the mailbox (goal <= 2).
 
-``--parts change``: the cost of the cycle that applies a change, against the cycles without
-one in the same run: per change, the applied cycle's TET minus the median TET of the 200
-cycles before it; medians over 40 changes of one value (``controller.sta.k1``) and 40 of
-every tunable at once (limits and the reference at their live values: valid, not loosened).
+``--parts change``: the cost of a change to the cycles that handle it, against the cycles
+without one in the same run: for each of the three cycles around the applied one (judge,
+apply, acknowledge), its TET (and read time) minus the median of the 200 cycles before;
+medians over 40 changes of one value (``controller.sta.k1``) and 40 of every tunable at once
+(limits and the reference at their live values: valid, not loosened); the figure is the
+worst of the three cycles' medians.
 
 ``--parts storm``: one run of quiet, storm, quiet (``--seconds`` each after the warm-up); in
 the storm 4 client threads post valid gain changes back to back as fast as the console takes
@@ -239,16 +241,22 @@ def change_run(tmp: Path, i: int, rate: float, n_changes: int) -> dict[str, Any]
     cycle = column(data, header, "cycle").astype(int)
     row_of = {c: r for r, c in enumerate(cycle)}
     out: dict[str, Any] = {"tunables": len(every)}
-    # read_us: the change is applied at the top of the cycle, inside its read phase
+    # A change is handled at the top of the cycle (inside its read phase), over the cycle
+    # before the applied one (judged), the applied one, and the one after (acknowledged and
+    # audited); the release before did it all in the applied one. Per change and cycle: its
+    # extra over the median of the 200 cycles before; summarised per cycle over the changes
+    # (a median per cycle, not a max over three noisy cycles, which would be biased up).
     for name in ("tet_us", "read_us"):
         values = column(data, header, name)
         for part, applied in cycles.items():
-            extra = []
+            extra: list[list[float]] = [[], [], []]
             for c in applied:
                 r = row_of.get(c)
-                if r is None or r < 200:
+                if r is None or r < 201 or r + 1 >= len(values):
                     continue
-                extra.append(float(values[r] - np.median(values[r - 200:r])))
+                base = float(np.median(values[r - 201:r - 1]))
+                for q in range(3):
+                    extra[q].append(float(values[r - 1 + q]) - base)
             out[f"{part}_{name}"] = extra
     return out
 
@@ -315,11 +323,13 @@ def changes_main(a: argparse.Namespace, parts: set[str]) -> dict[str, Any]:
             runs = [change_run(Path(tmp), r, a.rate, 40) for r in range(a.repeats)]
             result["tunables"] = runs[0]["tunables"]
             for name in ("tet_us", "read_us"):
-                result[f"change_extra_{name}"] = {
-                    part: {**_spread([x for r in runs for x in r[f"{part}_{name}"]]),
-                           "run_medians": [statistics.median(r[f"{part}_{name}"])
-                                           for r in runs]}
-                    for part in ("one", "all")}
+                for part in ("one", "all"):
+                    per_cycle = [_spread([x for r in runs for x in r[f"{part}_{name}"][q]])
+                                 for q in range(3)]
+                    medians = [c["median"] for c in per_cycle]
+                    result[f"change_extra_{name}_{part}"] = {
+                        "worst_cycle_median": max(medians), "sum_of_medians": sum(medians),
+                        "before_applied_applied_after": per_cycle}
         if "storm" in parts:
             runs = [storm_run(Path(tmp), 100 + r, a.rate, a.seconds) for r in range(a.repeats)]
             ratios = [r["storm_tet_p99_us"] / r["quiet_tet_p99_us"] for r in runs]

@@ -204,6 +204,10 @@ class Mailbox:
         self.buf[:SIZE] = bytes(SIZE)
         self.view = self.buf[:1]  # what the loop reads every cycle
         self.seen_seq = 0
+        self.step = 0  # of the request being handled (see service)
+        self.decision: tuple[int, int, float, float, list[tuple[int, float]]] = (
+            REFUSED_INVALID, NO_INDEX, math.nan, math.nan, [])
+        self.applied_at = (0, 0.0)
         self.state_seen = supervisor.state
         _U64.pack_into(self.buf, STATE, supervisor.state)
         self.values = [b.get() for b in self.bindings]  # as published in the block
@@ -215,11 +219,24 @@ class Mailbox:
 
     def service(self, k: int, t_s: float, state: int) -> tuple[int, int]:
         """Called at the cycle boundary when the request byte or the supervisor's ``state``
-        changed; returns (the request seen, the state seen) for the loop's next compares."""
+        changed; returns (the request seen, the state seen) for the loop's next compares.
+
+        A request is handled in three steps, one per cycle, so that no cycle carries the
+        whole cost (each step is a few dozen lines of Python that run cold): judge it, apply
+        it (this cycle's control step is the first to use it: ``ack_cycle``), then
+        acknowledge and audit it. The request counts as seen only after the third, so the
+        loop's compare keeps calling until then."""
         seq = self.buf[REQ_SEQ]
         if seq != self.seen_seq:
-            self._apply(seq, k, t_s)
-            self.seen_seq = seq
+            step = self.step
+            if step == 0:
+                self._judge()
+            elif step == 1:
+                self._apply(k, t_s)
+            else:
+                self._acknowledge(seq)
+                self.seen_seq = seq
+            self.step = (step + 1) % 3
         if state != self.state_seen:
             self._state_changed(k, t_s)
         return self.seen_seq, self.state_seen
@@ -234,7 +251,11 @@ class Mailbox:
             _F64.pack_into(buf, LIVE + 8 * j, values[j])
         _U64.pack_into(buf, LIVE_SEQ, seq + 2)
 
-    def _judge(self, n: int) -> tuple[int, int, float, float, list[tuple[int, float]]]:
+    def _judge(self) -> None:
+        """Step 1: decide on the request in the block (nothing changes yet)."""
+        self.decision = self._decide(_U64.unpack_from(self.buf, REQ_N)[0])
+
+    def _decide(self, n: int) -> tuple[int, int, float, float, list[tuple[int, float]]]:
         """(status, tunable index, asked, live, the entries) of the request in the block."""
         buf, bindings = self.buf, self.bindings
         if not 0 < n <= MAX_ENTRIES:
@@ -269,31 +290,45 @@ class Mailbox:
                 return status, j, asked, live, []
         return APPLIED, NO_INDEX, 0.0, 0.0, entries
 
-    def _apply(self, seq: int, k: int, t_s: float) -> None:
-        buf, bindings, audit = self.buf, self.bindings, self.audit
-        n = _U64.unpack_from(buf, REQ_N)[0]
-        who = buf[WHO:WHO + min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])]
-        status, index, asked, live, entries = self._judge(n)
-        values = self.values
-        for i, (j, value) in enumerate(entries):  # all of them before this cycle's control
+    def _apply(self, k: int, t_s: float) -> None:
+        """Step 2, the next cycle: apply all of the entries before this cycle's control step
+        (only the mailbox changes these values, so the judgement still holds; a trip in
+        between refuses it)."""
+        status, _, _, _, entries = self.decision
+        self.applied_at = (k, t_s)
+        if status != APPLIED:
+            return
+        if self.supervisor.state >= STOPPING:
+            self.decision = (REFUSED_STATE, entries[0][0], entries[0][1],
+                             self.values[entries[0][0]], [])
+            return
+        buf, bindings, values = self.buf, self.bindings, self.values
+        for i, (j, value) in enumerate(entries):
             b = bindings[j]
-            old = b.get()
+            _F64.pack_into(buf, ACK_OLD + 8 * i, b.get())
             b.set(value, t_s)
             values[j] = b.get()
-            _F64.pack_into(buf, ACK_OLD + 8 * i, old)
-            audit.put(EVENT_PARAM, k, t_s, old, values[j], b.name_bytes, who)
-        if entries:
-            self._publish([j for j, _ in entries])
-        elif audit.free() > 0:  # a refusal is audited too (not when there is no room)
+        self._publish([j for j, _ in entries])
+
+    def _acknowledge(self, seq: int) -> None:
+        """Step 3: audit the outcome (raw numbers: the writer formats them), then the ack."""
+        buf, bindings, audit = self.buf, self.bindings, self.audit
+        status, index, asked, live, entries = self.decision
+        k, t_s = self.applied_at
+        who = buf[WHO:WHO + min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])]
+        for i, (j, _) in enumerate(entries):
+            audit.put(EVENT_PARAM, k, t_s, _F64.unpack_from(buf, ACK_OLD + 8 * i)[0],
+                      self.values[j], bindings[j].name_bytes, who)
+        if not entries and audit.free() > 0:  # a refusal is audited too (if there is room)
             name = bindings[index].name_bytes if index < len(bindings) else b""
             audit.put(EVENT_REFUSED, k, t_s, live, asked, name, who, extra=_REASONS[status])
         audit.publish()
+        who.release()
         _REFUSAL.pack_into(buf, ACK_INDEX, index, asked, live)
         _U64.pack_into(buf, ACK_STATUS, status)
         _U64.pack_into(buf, ACK_CYCLE, k)
         _F64.pack_into(buf, ACK_T, t_s)
         _U64.pack_into(buf, ACK_SEQ, seq)  # last: the console reads the fields above after it
-        who.release()
 
     def _state_changed(self, k: int, t_s: float) -> None:
         sup = self.supervisor

@@ -68,6 +68,16 @@ def _mailbox(values: dict[str, float], tmp_path):
     return a.box, a.sup, a
 
 
+def serve(box, k: int, state: int) -> int:
+    """Call the mailbox as the loop does (cycle after cycle while the request byte differs
+    from the one it returned), from cycle ``k``; returns the request seen."""
+    seen = -1
+    while seen != box.view[0]:
+        seen, _ = box.service(k, k * 0.001, state)
+        k += 1
+    return seen
+
+
 def _status(buf) -> tuple[int, int, int]:
     return (struct.unpack_from("=Q", buf, ACK_SEQ)[0], struct.unpack_from("=Q", buf, ACK_STATUS)[0],
             struct.unpack_from("=Q", buf, ACK_CYCLE)[0])
@@ -78,26 +88,26 @@ def test_request_applied_atomically_at_the_boundary_and_acknowledged(tmp_path):
     box, sup, audited = _mailbox(values, tmp_path)
     client = MailboxClient(box.name)
     try:
-        seen, state = box.view[0], sup.state
+        seen = box.view[0]
         assert box.view[0] == seen  # nothing to do: the loop's compare is false
         seq = client.submit([(0, 3.0), (1, 4.0)], "op@127.0.0.1:1")
         assert box.view[0] != seen and client.busy()
-        seen, state = box.service(7, 0.007, sup.state)
+        seen = serve(box, 6, sup.state)
         assert seen == seq and values == {"a": 3.0, "b": 4.0}
         assert _status(box.buf) == (seq, APPLIED, 7) and not client.busy()
         assert client.ack(2)["old"] == [1.0, 2.0]
         assert client.live_values(2) == [3.0, 4.0]
         # out of the loop's own range (the console should have refused it): nothing applied
         seq = client.submit([(0, 5.0), (1, 11.0)], "x")
-        box.service(8, 0.008, sup.state)
+        serve(box, 20, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_INVALID) and values["a"] == 3.0
         seq = client.submit([(5, 1.0)], "x")  # no such parameter
-        box.service(9, 0.009, sup.state)
+        serve(box, 30, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_INVALID)
         # the sequence byte wraps at 256 without a request being lost
         for i in range(300):
             seq = client.submit([(0, float(i % 10))], "x")
-            seen, state = box.service(10 + i, 0.0, sup.state)
+            seen = serve(box, 100 + 3 * i, sup.state)
             assert seen == seq == box.view[0] and values["a"] == float(i % 10)
             if i % 100 == 99:  # the writer drains the event ring every 20 ms
                 time.sleep(0.1)
@@ -105,8 +115,8 @@ def test_request_applied_atomically_at_the_boundary_and_acknowledged(tmp_path):
         assert [(e["kind"], e["name"], e["old"], e["new"], e["cycle"], e["who"])
                 for e in events[:2]] == [("param", "a", 1.0, 3.0, 7, "op@127.0.0.1:1"),
                                          ("param", "b", 2.0, 4.0, 7, "op@127.0.0.1:1")]
-        assert [(e["kind"], e["cycle"]) for e in events[2:4]] == [("param_refused", 8),
-                                                                 ("param_refused", 9)]
+        assert [(e["kind"], e["cycle"]) for e in events[2:4]] == [("param_refused", 21),
+                                                                 ("param_refused", 31)]
         assert len(events) == 4 + 300 and all(e["kind"] == "param" for e in events[4:])
     finally:
         client.close()
@@ -123,7 +133,7 @@ def test_refused_while_tripped_and_the_trip_published(tmp_path):
         sup.state = TRIPPED
         sup.trip = "position_limit: 0.31 m > 0.295 m (cycle 20, t = 0.020 s)"
         seq = client.submit([(0, 2.0)], "x")
-        box.service(21, 0.021, sup.state)
+        serve(box, 20, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_STATE) and values["a"] == 1.0
         assert client.loop_status()["trip"].startswith("position_limit")
         events = audited.events()
@@ -359,7 +369,7 @@ def test_the_loops_judge_keeps_the_references_levels_inside_the_live_limits(tmp_
     try:
         def change(**values):
             client.submit([(at[k.replace("__", ".")], v) for k, v in values.items()], "x")
-            box.service(1, 0.0, RUNNING)
+            serve(box, 1, RUNNING)
             return client.ack(len(values))
 
         ack = change(reference__amplitude_m=0.2)  # 0.1 + 0.2 = 0.3 > 0.295

@@ -31,6 +31,16 @@ class Sup:
     trip = None
 
 
+def serve(box, k: int, state: int) -> int:
+    """Call the mailbox as the loop does (cycle after cycle while the request byte differs
+    from the one it returned), from cycle ``k``; returns the request seen."""
+    seen = -1
+    while seen != box.view[0]:
+        seen, _ = box.service(k, k * 0.001, state)
+        k += 1
+    return seen
+
+
 def _ack(box: Mailbox) -> tuple[int, int]:
     return (struct.unpack_from("=Q", box.buf, ACK_SEQ)[0],
             struct.unpack_from("=Q", box.buf, ACK_STATUS)[0])
@@ -72,17 +82,17 @@ def test_the_loop_refuses_a_loosening_limit_against_the_value_it_uses(audited):
     values = {"safety.u_max_v": 10.0, "gain": 1.0}
     box, client, events = audited(values, {"safety.u_max_v": -1})
     seq = client.submit([(0, 8.0)], "a@127.0.0.1:1")
-    box.service(10, 0.1, RUNNING)
+    serve(box, 9, RUNNING)  # applied at cycle 10
     assert _ack(box) == (seq, APPLIED) and values["safety.u_max_v"] == 8.0
     seq = client.submit([(1, 2.0), (0, 8.5)], "b@127.0.0.1:2")
-    box.service(11, 0.11, RUNNING)
+    serve(box, 10, RUNNING)
     assert _ack(box) == (seq, REFUSED_LOOSEN)
     assert values == {"safety.u_max_v": 8.0, "gain": 1.0}  # all or nothing
     ack = client.ack(2)
     assert (ack["index"], ack["asked"], ack["live"]) == (0, 8.5, 8.0)
     assert client.live_values(2) == [8.0, 1.0]
     seq = client.submit([(0, 7.5)], "a@127.0.0.1:1")  # tightening again: fine
-    box.service(12, 0.12, RUNNING)
+    serve(box, 11, RUNNING)
     assert _ack(box) == (seq, APPLIED) and values["safety.u_max_v"] == 7.5
     got = [(e["kind"], e["cycle"], e["name"], e["old"], e["new"], e["who"]) for e in events()]
     assert got == [("param", 10, "safety.u_max_v", 10.0, 8.0, "a@127.0.0.1:1"),
@@ -95,7 +105,7 @@ def test_a_lower_limit_may_only_rise(audited):
     values = {"safety.position_min_m": 0.005}
     box, client, _ = audited(values, {"safety.position_min_m": +1})
     client.submit([(0, 0.001)], "x")
-    box.service(1, 0.0, RUNNING)
+    serve(box, 1, RUNNING)
     assert _ack(box)[1] == REFUSED_LOOSEN and values["safety.position_min_m"] == 0.005
 
 
@@ -111,7 +121,7 @@ def test_the_judges_refusal_applies_nothing_and_names_the_limit(audited):
 
     box, client, events = audited(values, {}, judge)
     client.submit([(1, 3.0), (0, 0.3)], "x")
-    box.service(5, 0.05, RUNNING)
+    serve(box, 4, RUNNING)
     assert _ack(box)[1] == REFUSED_TARGET
     assert values == {"reference.amplitude_m": 0.1, "gain": 1.0, "safety.position_max_m": 0.295}
     ack = client.ack(2)
