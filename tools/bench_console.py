@@ -18,11 +18,12 @@ headless Chromium (Debian's, through its chromedriver) showing the page. Figures
   running when the console wrote it to the mailbox (goal <= 2).
 
 ``--parts change``: the cost of a change to the cycles that handle it, against the cycles
-without one in the same run: for each of the three cycles around the applied one (judge,
-apply, acknowledge), its TET (and read time) minus the median of the 200 cycles before;
+without one in the same run: for each of the five cycles that handle it (judge, apply,
+publish, audit, acknowledge), its TET (and read time) minus the median of the 200 cycles before;
 medians over 40 changes of one value (``controller.sta.k1``) and 40 of every tunable at once
 (limits and the reference at their live values: valid, not loosened); the figure is the
-worst of the three cycles' medians.
+worst of the five cycles' medians (the old release did all
+of it in one cycle, so its figure is that cycle's).
 
 ``--parts storm``: one run of quiet, storm, quiet (``--seconds`` each after the warm-up); in
 the storm 4 client threads post valid gain changes back to back as fast as the console takes
@@ -242,20 +243,21 @@ def change_run(tmp: Path, i: int, rate: float, n_changes: int) -> dict[str, Any]
     row_of = {c: r for r, c in enumerate(cycle)}
     out: dict[str, Any] = {"tunables": len(every)}
     # A change is handled at the top of the cycle (inside its read phase), over the cycle
-    # before the applied one (judged), the applied one, and the one after (acknowledged and
-    # audited); the release before did it all in the applied one. Per change and cycle: its
-    # extra over the median of the 200 cycles before; summarised per cycle over the changes
-    # (a median per cycle, not a max over three noisy cycles, which would be biased up).
+    # before the applied one (judged), the applied one, and the three after (the live values
+    # published, the audit, the ack); the release before did it all in the applied one. Per
+    # change and cycle: its extra over the median of the 200 cycles before; summarised per
+    # cycle over the changes (a median per cycle, not a max over noisy cycles, which would be
+    # biased up).
     for name in ("tet_us", "read_us"):
         values = column(data, header, name)
         for part, applied in cycles.items():
-            extra: list[list[float]] = [[], [], []]
+            extra: list[list[float]] = [[], [], [], [], []]
             for c in applied:
                 r = row_of.get(c)
-                if r is None or r < 201 or r + 1 >= len(values):
+                if r is None or r < 201 or r + 3 >= len(values):
                     continue
                 base = float(np.median(values[r - 201:r - 1]))
-                for q in range(3):
+                for q in range(5):
                     extra[q].append(float(values[r - 1 + q]) - base)
             out[f"{part}_{name}"] = extra
     return out
@@ -325,11 +327,11 @@ def changes_main(a: argparse.Namespace, parts: set[str]) -> dict[str, Any]:
             for name in ("tet_us", "read_us"):
                 for part in ("one", "all"):
                     per_cycle = [_spread([x for r in runs for x in r[f"{part}_{name}"][q]])
-                                 for q in range(3)]
+                                 for q in range(5)]
                     medians = [c["median"] for c in per_cycle]
                     result[f"change_extra_{name}_{part}"] = {
                         "worst_cycle_median": max(medians), "sum_of_medians": sum(medians),
-                        "before_applied_applied_after": per_cycle}
+                        "judge_apply_publish_audit_ack": per_cycle}
         if "storm" in parts:
             runs = [storm_run(Path(tmp), 100 + r, a.rate, a.seconds) for r in range(a.repeats)]
             ratios = [r["storm_tet_p99_us"] / r["quiet_tet_p99_us"] for r in runs]

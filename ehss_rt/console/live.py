@@ -31,7 +31,7 @@ class LiveTuning:
         self.bindings = bind(self.tunables, controller, reference, supervisor, loop)
         self.loop = loop
         self.mailbox = Mailbox(self.bindings, supervisor,
-                               make_judge(self.tunables, reference, loop))
+                               *make_judge(self.tunables, reference, loop))
         loop.mailbox = self.mailbox
         self.process: Any = None
 

@@ -215,12 +215,14 @@ def reference_span(reference: Any, base_m: float, offset_m: float, amplitude_m: 
     return min(level, level + amplitude_m), max(level, level + amplitude_m)  # step, pulse
 
 
-def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> Judge:
+def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> tuple[Judge, int]:
     """The rules across values that the loop checks when it applies a change (after each
     value's range and tighten-only direction): the position limits stay in order, and the
-    reference's levels stay inside them. Before the valve is enabled a relative reference has
-    no base yet (it becomes the position at enable, which the supervisor requires inside the
-    limits): its levels are checked from the first change after enable on."""
+    reference's levels stay inside them. Returns the judge and the bit mask of the tunables
+    whose change it needs to see (the others, the gains, cannot break these rules).
+    Before the valve is enabled a relative reference has no base yet (it becomes the
+    position at enable, which the supervisor requires inside the limits): its levels are
+    checked from the first change after enable on."""
     at = {t.name: j for j, t in enumerate(tunables)}
     lo_j, hi_j = at["safety.position_min_m"], at["safety.position_max_m"]
     offset_j = at["reference.offset_m"]
@@ -236,8 +238,6 @@ def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> Judge:
         lo, hi = proposed[lo_j], proposed[hi_j]
         if not lo < hi:
             return REFUSED_LIMITS, lo_j, lo, hi
-        if not touched & watched:
-            return _OK
         base = reference.base_m
         if not math.isfinite(base):
             if loop.relative_reference:
@@ -253,7 +253,7 @@ def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> Judge:
             return REFUSED_TARGET, lo_j, low, lo
         return _OK
 
-    return judge
+    return judge, watched
 
 
 def _accessors(name: str, ctrl: Any, ref: Any, sup: Any, loop: Any) -> tuple[Any, Any]:

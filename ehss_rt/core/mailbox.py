@@ -128,6 +128,8 @@ class Binding:
 class NoAudit:
     """Before the recording is open: no room, so a change is refused rather than unaudited."""
 
+    room = 0
+
     def free(self) -> int:
         return 0
 
@@ -178,18 +180,23 @@ class NullMailbox:
 class Mailbox:
     """The loop's end: created (and owned) by the loop process, polled once per cycle.
     ``audit`` is the recording's event ring (:class:`ehss_rt.core.recorder.AuditRing`), set
-    once the recording is open; ``judge`` checks rules that span several values."""
+    once the recording is open; ``judge`` checks rules that span several values, for a
+    change that touches one of the tunables in the bit mask ``watched``."""
 
     def __init__(self, bindings: Sequence[Binding], supervisor: Any,
-                 judge: Judge | None = None) -> None:
+                 judge: Judge | None = None, watched: int = 0) -> None:
         refusal = store_order_refusal("--console (the parameter mailbox)")
         if refusal is not None:
             raise ConfigError(refusal)
         if len(bindings) > MAX_ENTRIES:
             raise ValueError(f"at most {MAX_ENTRIES} tunables")
         self.bindings = list(bindings)
+        # what the cycle needs of each binding, in one tuple (one lookup, not five)
+        self.specs = [(b.lo, b.hi, b.tighten, b.get, b.set) for b in self.bindings]
+        self.names = [b.name_bytes for b in self.bindings]
         self.supervisor = supervisor
         self.judge = judge
+        self.watched = watched if judge is not None else 0  # the bits that need the judge
         self.audit: Any = NoAudit()
         name = f"ehsscon_{os.getpid()}_{secrets.token_hex(4)}"
         if sys.version_info >= (3, 13):
@@ -204,14 +211,15 @@ class Mailbox:
         self.buf[:SIZE] = bytes(SIZE)
         self.view = self.buf[:1]  # what the loop reads every cycle
         self.seen_seq = 0
-        self.step = 0  # of the request being handled (see service)
-        self.decision: tuple[int, int, float, float, list[tuple[int, float]]] = (
-            REFUSED_INVALID, NO_INDEX, math.nan, math.nan, [])
+        # the request being handled (see service): its step, entries, refusal, cycle
+        self.step = 0
+        self.entries: list[tuple[int, float]] = []
+        self.refusal: tuple[int, int, float, float] | None = None
         self.applied_at = (0, 0.0)
         self.state_seen = supervisor.state
         _U64.pack_into(self.buf, STATE, supervisor.state)
         self.values = [b.get() for b in self.bindings]  # as published in the block
-        self._publish(range(len(self.bindings)))
+        self._publish([(j, v) for j, v in enumerate(self.values)])
 
     def started(self, start_ns: int, period_ns: int) -> None:
         _U64.pack_into(self.buf, START_NS, start_ns)
@@ -221,111 +229,138 @@ class Mailbox:
         """Called at the cycle boundary when the request byte or the supervisor's ``state``
         changed; returns (the request seen, the state seen) for the loop's next compares.
 
-        A request is handled in three steps, one per cycle, so that no cycle carries the
-        whole cost (each step is a few dozen lines of Python that run cold): judge it, apply
-        it (this cycle's control step is the first to use it: ``ack_cycle``), then
-        acknowledge and audit it. The request counts as seen only after the third, so the
-        loop's compare keeps calling until then."""
+        A request is handled in five steps, one per cycle, so that no cycle carries the whole
+        cost (each is a dozen lines of Python, and they run cold): judge it; apply it (this
+        cycle's control step is the first to use it: ``ack_cycle``); publish the values now
+        in use; audit; acknowledge. The request counts as seen only after the last step, so
+        the loop's compare keeps calling until then. Only the first two come before the new
+        values are used (the hand-over stays at most two cycles)."""
         seq = self.buf[REQ_SEQ]
         if seq != self.seen_seq:
             step = self.step
+            self.step = step + 1
             if step == 0:
                 self._judge()
             elif step == 1:
                 self._apply(k, t_s)
+            elif step == 2:
+                self._publish(self.entries)
+            elif step == 3:
+                self._audit()
             else:
                 self._acknowledge(seq)
                 self.seen_seq = seq
-            self.step = (step + 1) % 3
+                self.step = 0
         if state != self.state_seen:
             self._state_changed(k, t_s)
         return self.seen_seq, self.state_seen
 
-    def _publish(self, indices: Any) -> None:
+    def _publish(self, entries: Sequence[tuple[int, float]]) -> None:
         """The values the loop uses now, for the console: a sequence count around them (odd
         while rewriting), so a reader never takes a half-written set."""
         buf, values = self.buf, self.values
         seq = _U64.unpack_from(buf, LIVE_SEQ)[0]
         _U64.pack_into(buf, LIVE_SEQ, seq + 1)
-        for j in indices:
+        for j, _ in entries:
             _F64.pack_into(buf, LIVE + 8 * j, values[j])
         _U64.pack_into(buf, LIVE_SEQ, seq + 2)
 
-    def _judge(self) -> None:
-        """Step 1: decide on the request in the block (nothing changes yet)."""
-        self.decision = self._decide(_U64.unpack_from(self.buf, REQ_N)[0])
+    def _refuse(self, status: int, index: int, asked: float, live: float) -> None:
+        self.refusal = (status, index, asked, live)
+        self.entries.clear()
 
-    def _decide(self, n: int) -> tuple[int, int, float, float, list[tuple[int, float]]]:
-        """(status, tunable index, asked, live, the entries) of the request in the block."""
-        buf, bindings = self.buf, self.bindings
+    def _judge(self) -> None:
+        """Step 1: decide on the request in the block; nothing changes yet. A refusal is
+        kept as (status, the tunable it names, asked, live)."""
+        buf, specs = self.buf, self.specs
+        n = _U64.unpack_from(buf, REQ_N)[0]
+        self.refusal = None
+        entries = self.entries
+        entries.clear()
         if not 0 < n <= MAX_ENTRIES:
-            return REFUSED_INVALID, NO_INDEX, float(n), math.nan, []
-        if self.supervisor.state >= STOPPING or self.audit.free() < n:
+            return self._refuse(REFUSED_INVALID, NO_INDEX, float(n), math.nan)
+        if self.supervisor.state >= STOPPING or self.audit.room < n:
             status = REFUSED_STATE if self.supervisor.state >= STOPPING else REFUSED_AUDIT
             index, value = _ENTRY.unpack_from(buf, ENTRIES)  # the audit names the first one
-            j = int(index) if math.isfinite(index) and 0 <= index < len(bindings) else -1
-            if j < 0:
-                return status, NO_INDEX, value, math.nan, []
-            return status, j, value, bindings[j].get(), []
-        proposed = self.values.copy()
-        entries: list[tuple[int, float]] = []
-        touched = 0
+            j = int(index) if math.isfinite(index) and 0 <= index < len(specs) else -1
+            return self._refuse(status, NO_INDEX if j < 0 else j, value,
+                                math.nan if j < 0 else specs[j][3]())
+        mask = 0
         for i in range(n):
             index, value = _ENTRY.unpack_from(buf, ENTRIES + 16 * i)
-            j = int(index) if math.isfinite(index) else -1
-            if not 0 <= j < len(bindings):
-                return REFUSED_INVALID, NO_INDEX, index, math.nan, []
-            b = bindings[j]
-            if not b.lo <= value <= b.hi:  # also false for NaN
-                return REFUSED_INVALID, j, value, b.get(), []
-            now = b.get()  # what the loop uses now, not what anybody cached
-            if (b.tighten < 0 and value > now) or (b.tighten > 0 and value < now):
-                return REFUSED_LOOSEN, j, value, now, []
-            proposed[j] = value
-            touched |= 1 << j
+            j = int(index) if 0.0 <= index < len(specs) else -1  # NaN compares false
+            if j < 0:
+                return self._refuse(REFUSED_INVALID, NO_INDEX, index, math.nan)
+            lo, hi, tighten, get, _ = specs[j]
+            now = get()  # what the loop uses now, not what anybody cached
+            if not lo <= value <= hi:  # also false for NaN
+                return self._refuse(REFUSED_INVALID, j, value, now)
+            if (tighten < 0 and value > now) or (tighten > 0 and value < now):
+                return self._refuse(REFUSED_LOOSEN, j, value, now)
             entries.append((j, value))
-        if self.judge is not None:
-            status, j, asked, live = self.judge(proposed, touched)
+            mask |= 1 << j
+        if mask & self.watched:  # a rule across values may be concerned: ask the judge
+            proposed = self.values.copy()
+            for j, value in entries:
+                proposed[j] = value
+            status, j, asked, live = self.judge(proposed, mask)  # type: ignore[misc]
             if status != APPLIED:
-                return status, j, asked, live, []
-        return APPLIED, NO_INDEX, 0.0, 0.0, entries
+                return self._refuse(status, j, asked, live)
+        return None
 
     def _apply(self, k: int, t_s: float) -> None:
         """Step 2, the next cycle: apply all of the entries before this cycle's control step
         (only the mailbox changes these values, so the judgement still holds; a trip in
         between refuses it)."""
-        status, _, _, _, entries = self.decision
         self.applied_at = (k, t_s)
-        if status != APPLIED:
+        entries = self.entries
+        if not entries:
             return
         if self.supervisor.state >= STOPPING:
-            self.decision = (REFUSED_STATE, entries[0][0], entries[0][1],
-                             self.values[entries[0][0]], [])
-            return
-        buf, bindings, values = self.buf, self.bindings, self.values
-        for i, (j, value) in enumerate(entries):
-            b = bindings[j]
-            _F64.pack_into(buf, ACK_OLD + 8 * i, b.get())
-            b.set(value, t_s)
-            values[j] = b.get()
-        self._publish([j for j, _ in entries])
+            j, value = entries[0]
+            return self._refuse(REFUSED_STATE, j, value, self.values[j])
+        buf, specs, values = self.buf, self.specs, self.values
+        i = ACK_OLD
+        for j, value in entries:
+            _, _, _, get, put = specs[j]
+            _F64.pack_into(buf, i, get())
+            put(value, t_s)
+            values[j] = get()
+            i += 8
+        return None
 
-    def _acknowledge(self, seq: int) -> None:
-        """Step 3: audit the outcome (raw numbers: the writer formats them), then the ack."""
-        buf, bindings, audit = self.buf, self.bindings, self.audit
-        status, index, asked, live, entries = self.decision
+    def _audit(self) -> None:
+        """Step 4: the outcome into the recording's event ring, as raw numbers (the writer
+        formats them)."""
+        buf, audit = self.buf, self.audit
         k, t_s = self.applied_at
         who = buf[WHO:WHO + min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])]
-        for i, (j, _) in enumerate(entries):
-            audit.put(EVENT_PARAM, k, t_s, _F64.unpack_from(buf, ACK_OLD + 8 * i)[0],
-                      self.values[j], bindings[j].name_bytes, who)
-        if not entries and audit.free() > 0:  # a refusal is audited too (if there is room)
-            name = bindings[index].name_bytes if index < len(bindings) else b""
+        refusal = self.refusal
+        if refusal is None:
+            names, values, i = self.names, self.values, ACK_OLD
+            for j, _ in self.entries:
+                audit.put(EVENT_PARAM, k, t_s, _F64.unpack_from(buf, i)[0], values[j],
+                          names[j], who)
+                i += 8
+        elif audit.free() > 0:  # a refusal is audited too (if there is room)
+            status, index, asked, live = refusal
+            name = self.names[index] if index < len(self.names) else b""
             audit.put(EVENT_REFUSED, k, t_s, live, asked, name, who, extra=_REASONS[status])
         audit.publish()
         who.release()
-        _REFUSAL.pack_into(buf, ACK_INDEX, index, asked, live)
-        _U64.pack_into(buf, ACK_STATUS, status)
+
+    def _acknowledge(self, seq: int) -> None:
+        """Step 5: the ack, its sequence number last."""
+        buf = self.buf
+        k, t_s = self.applied_at
+        refusal = self.refusal
+        if refusal is None:
+            _REFUSAL.pack_into(buf, ACK_INDEX, NO_INDEX, 0.0, 0.0)
+            _U64.pack_into(buf, ACK_STATUS, APPLIED)
+        else:
+            status, index, asked, live = refusal
+            _REFUSAL.pack_into(buf, ACK_INDEX, index, asked, live)
+            _U64.pack_into(buf, ACK_STATUS, status)
         _U64.pack_into(buf, ACK_CYCLE, k)
         _F64.pack_into(buf, ACK_T, t_s)
         _U64.pack_into(buf, ACK_SEQ, seq)  # last: the console reads the fields above after it

@@ -256,20 +256,25 @@ class AuditRing:
 
     ``put`` packs one record into the next slot, ``publish`` makes all put so far visible to
     the writer with one counter store (the records first, the counter last, as for rows).
-    The caller checks ``free()`` first (a change is refused rather than left unaudited) and
-    gives texts that fit their fields (:data:`EVENT_TEXTS`); nothing here blocks, formats
-    or allocates beyond the slice objects of the copies."""
+    The caller checks ``room`` (or ``free()``) first (a change is refused rather than left
+    unaudited) and gives texts that fit their fields (:data:`EVENT_TEXTS`); nothing here
+    blocks, formats or allocates beyond the slice objects of the copies."""
 
     def __init__(self, ctrl: memoryview, events: memoryview) -> None:
         self.ctrl, self.events = ctrl, events
         self.head = ctrl[EV_HEAD_INDEX]
         self.tail = ctrl[EV_TAIL_INDEX]
+        # slots free as of the last publish(): a lower bound (the writer only frees more),
+        # read by the cycle that judges a change without touching the shared counter
+        self.room = EVENT_SLOTS - (self.head - self.tail)
         (self._name, _), (self._who, _), (self._old, _), (self._new, _), (self._extra, _) = (
             EVENT_TEXTS)
 
     def free(self) -> int:
+        """Slots free now (the writer's tail read afresh)."""
         self.tail = self.ctrl[EV_TAIL_INDEX]
-        return EVENT_SLOTS - (self.head - self.tail)
+        self.room = EVENT_SLOTS - (self.head - self.tail)
+        return self.room
 
     def put(self, kind: int, cycle: int, t_s: float, old: float, new: float, name: bytes,
             who: bytes | memoryview, old_text: bytes = b"", new_text: bytes = b"",
@@ -293,7 +298,9 @@ class AuditRing:
         self.head += 1
 
     def publish(self) -> None:
-        self.ctrl[EV_HEAD_INDEX] = self.head
+        ctrl = self.ctrl
+        ctrl[EV_HEAD_INDEX] = self.head
+        self.room = EVENT_SLOTS - (self.head - ctrl[EV_TAIL_INDEX])
 
 
 class Recorder:

@@ -358,7 +358,7 @@ def test_the_loops_judge_keeps_the_references_levels_inside_the_live_limits(tmp_
                           vel_max=0.5)
     law = StaDo(4.7, 0.01, 1e-3, u_max_v=10.0, b0=0.0078)
     loop = SimpleNamespace(relative_reference=True, t_enable_s=0.0)
-    box = Mailbox(bind(tunables, law, step, sup, loop), sup, make_judge(tunables, step, loop))
+    box = Mailbox(bind(tunables, law, step, sup, loop), sup, *make_judge(tunables, step, loop))
     rec_path = tmp_path / "r.ehrec"
     from ehss_rt.core.recorder import Recorder
 

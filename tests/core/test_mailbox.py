@@ -50,11 +50,11 @@ def _ack(box: Mailbox) -> tuple[int, int]:
 def audited(tmp_path):
     made = []
 
-    def make(values, tighten, judge=None):
+    def make(values, tighten, judge=None, watched=0):
         bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
                             (lambda v, t, n=name: values.__setitem__(n, v)), tighten.get(name, 0))
                     for name in values]
-        box = Mailbox(bindings, Sup(), judge)
+        box = Mailbox(bindings, Sup(), judge, watched)
         path = tmp_path / "r.ehrec"
         rec = Recorder(path, ["t_s"], {}, rate_hz=100.0).open()
         box.audit = rec.audit
@@ -119,7 +119,7 @@ def test_the_judges_refusal_applies_nothing_and_names_the_limit(audited):
         return (REFUSED_TARGET, 2, target, proposed[2]) if target > proposed[2] else (
             APPLIED, 0, 0.0, 0.0)
 
-    box, client, events = audited(values, {}, judge)
+    box, client, events = audited(values, {}, judge, watched=0b101)  # amplitude, limit
     client.submit([(1, 3.0), (0, 0.3)], "x")
     serve(box, 4, RUNNING)
     assert _ack(box)[1] == REFUSED_TARGET
