@@ -259,7 +259,8 @@ def cmd_report(args: argparse.Namespace) -> int:
         for e in events:
             print(f"  event  cycle {e.get('cycle')}  t {e.get('t_s')} s  {e.get('name')}: "
                   f"{e.get('old')} -> {e.get('new')}  ({e.get('who')})"
-                  + (f"  {e['detail']}" if e.get("detail") else ""))
+                  + (f"  {e.get('detail') or e['reason']}" if e.get("detail") or e.get("reason")
+                     else ""))
     return 0
 
 

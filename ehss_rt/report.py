@@ -98,7 +98,8 @@ def plot(path: str | Path, png: str | Path, title: str = "") -> str:
 def _mark_events(axes: Any, events: list[dict[str, Any]]) -> None:
     """A vertical line on every panel at each live change (and trip), labelled on the top one."""
     for e in events:
-        if e.get("kind") == "state" and e.get("new") != "tripped":
+        if (e.get("kind") == "state" and e.get("new") != "tripped"
+                or e.get("kind") == "param_refused"):  # nothing changed there
             continue
         t = e.get("t_s")
         if not isinstance(t, int | float):

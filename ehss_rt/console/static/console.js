@@ -89,7 +89,7 @@ function markers() {
     ctx.setLineDash([3, 3]);
     ctx.lineWidth = 1.5;
     for (const e of ehss.events || []) {
-      if (e.kind === "state" && e.new !== "tripped") continue;
+      if ((e.kind === "state" && e.new !== "tripped") || e.kind === "param_refused") continue;
       const x = u.valToPos(Number(e.t_s), "x", true);
       if (!(x >= u.bbox.left && x <= u.bbox.left + u.bbox.width)) continue;
       ctx.strokeStyle = e.kind === "state" ? "#c62828" : "#1a7f37";
@@ -299,8 +299,9 @@ async function loadEvents() {
   const ol = $("events"); ol.innerHTML = "";
   for (const e of r.data.events.slice().reverse()) {
     const li = document.createElement("li");
-    li.textContent = `cycle ${e.cycle} · t ${Number(e.t_s).toFixed(3)} s · ${e.name}: ${fmt(e.old, 6)} → ${fmt(e.new, 6)} `;
-    const w = document.createElement("span"); w.className = "who"; w.textContent = `(${e.who})${e.detail ? " " + e.detail : ""}`;
+    const refused = e.kind === "param_refused" ? "refused " : "";
+    li.textContent = `cycle ${e.cycle} · t ${Number(e.t_s).toFixed(3)} s · ${refused}${e.name}: ${fmt(e.old, 6)} → ${fmt(e.new, 6)} `;
+    const w = document.createElement("span"); w.className = "who"; w.textContent = `(${e.who})${e.detail || e.reason ? " " + (e.detail || e.reason) : ""}`;
     li.appendChild(w); ol.appendChild(li);
   }
 }
