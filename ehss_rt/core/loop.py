@@ -232,6 +232,7 @@ class Loop:
                    timing.overruns, timing.skipped)  # record
             record_us = (perf() - t4) * 1e-3
             k += 1
+        mailbox.settle(k, k * dt)  # a change in hand is audited before the recording closes
         self.stats.wall_s = time.perf_counter() - wall0
         self.periods_elapsed = k
         return self.stats

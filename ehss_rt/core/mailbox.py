@@ -173,6 +173,9 @@ class NullMailbox:
     def service(self, k: int, t_s: float, state: int) -> tuple[int, int]:
         return 0, state  # only a state change gets here: nothing to publish
 
+    def settle(self, k: int, t_s: float) -> None:
+        return None
+
     def close(self) -> None:
         return None
 
@@ -254,6 +257,26 @@ class Mailbox:
         if state != self.state_seen:
             self._state_changed(k, t_s)
         return self.seen_seq, self.state_seen
+
+    def settle(self, k: int, t_s: float) -> None:
+        """The run has ended (cycle ``k``): finish the request in hand before the recording
+        closes, so that a change already applied is still audited and acknowledged; one only
+        judged is refused (the loop is done)."""
+        step = self.step
+        if step == 0:
+            return
+        if step == 1:  # judged only
+            self.applied_at = (k, t_s)
+            if self.refusal is None:
+                j, value = self.entries[0]
+                self._refuse(REFUSED_STATE, j, value, self.values[j])
+        if step <= 2:
+            self._publish(self.entries)
+        if step <= 3:
+            self._audit()
+        self._acknowledge(self.buf[REQ_SEQ])
+        self.seen_seq = self.buf[REQ_SEQ]
+        self.step = 0
 
     def _publish(self, entries: Sequence[tuple[int, float]]) -> None:
         """The values the loop uses now, for the console: a sequence count around them (odd

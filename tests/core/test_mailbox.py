@@ -13,6 +13,7 @@ from ehss_rt.core import recorder_writer
 from ehss_rt.core.mailbox import (
     APPLIED,
     REFUSED_LOOSEN,
+    REFUSED_STATE,
     REFUSED_TARGET,
     Binding,
     Mailbox,
@@ -129,6 +130,24 @@ def test_the_judges_refusal_applies_nothing_and_names_the_limit(audited):
     (event,) = events()
     assert (event["kind"], event["name"], event["old"]) == (
         "param_refused", "safety.position_max_m", 0.295)
+
+
+def test_a_change_in_hand_when_the_run_ends_is_audited_and_acknowledged(audited):
+    """The run ends (settle) between the steps of a change: one already applied is audited
+    and acknowledged as applied; one only judged is refused, nothing applied."""
+    values = {"gain": 1.0}
+    box, client, events = audited(values, {})
+    seq = client.submit([(0, 2.0)], "x")
+    box.service(1, 0.01, RUNNING)  # judged
+    box.service(2, 0.02, RUNNING)  # applied
+    box.settle(3, 0.03)
+    assert _ack(box) == (seq, APPLIED) and values["gain"] == 2.0
+    seq = client.submit([(0, 3.0)], "x")
+    box.service(4, 0.04, RUNNING)  # judged only
+    box.settle(5, 0.05)
+    assert _ack(box) == (seq, REFUSED_STATE) and values["gain"] == 2.0
+    assert [(e["kind"], e["cycle"], e["new"]) for e in events()] == [
+        ("param", 2, 2.0), ("param_refused", 5, 3.0)]
 
 
 def test_another_architecture_is_refused_with_one_line(monkeypatch, tmp_path, capsys):
