@@ -345,3 +345,28 @@ def test_reader_rejects_foreign_and_truncated_files(tmp_path: Path) -> None:
     empty.write_bytes(encode_header(["a", "b"], {}) + b"\x00" * 15)
     header, data = read_recording(empty)
     assert header["columns"] == ["a", "b"] and data.shape == (0, 2)
+
+
+def test_the_writer_formats_audit_records_as_the_lines_earlier_releases_wrote(tmp_path):
+    """The loop hands raw numbers; the writer's JSON lines are byte for byte those the
+    previous release formatted in the cycle (hand-written here), so old and new
+    ``.events`` files read alike; a non-finite number is null (strict JSON)."""
+    from ehss_rt.core.recorder import Recorder, read_events
+
+    path = tmp_path / "r.ehrec"
+    rec = Recorder(path, ["t_s"], {}, rate_hz=100.0).open()
+    rec.audit.put(1, 7, 0.007, 4.7, 0.0, b"controller.sta.k1", b"op@127.0.0.1:1")
+    rec.audit.put(3, 9, 0.009, 1.0, 3.0, b"state", b"loop", b"running", b"tripped",
+                  b"position_limit: 0.31 m > 0.295 m")
+    rec.audit.put(2, 11, 0.011, 8.0, float("nan"), b"safety.u_max_v", b"x", extra=b"why")
+    rec.audit.publish()
+    rec.close()
+    lines = (tmp_path / "r.ehrec.events").read_text().splitlines()
+    assert lines == [
+        '{"kind":"param","cycle":7,"t_s":0.007,"name":"controller.sta.k1","old":4.7,'
+        '"new":0.0,"who":"op@127.0.0.1:1"}',
+        '{"kind":"state","cycle":9,"t_s":0.009,"name":"state","old":"running",'
+        '"new":"tripped","who":"loop","detail":"position_limit: 0.31 m > 0.295 m"}',
+        '{"kind":"param_refused","cycle":11,"t_s":0.011,"name":"safety.u_max_v","old":8.0,'
+        '"new":null,"who":"x","reason":"why"}']
+    assert [e["kind"] for e in read_events(path)] == ["param", "state", "param_refused"]
