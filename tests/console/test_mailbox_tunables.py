@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import struct
+import time
 
 import pytest
 from hypothesis import given, settings
@@ -35,12 +36,46 @@ class FakeSupervisor:
         self.trip = None
 
 
-def _mailbox(values: dict[str, float]):
-    events: list[dict] = []
-    sup = FakeSupervisor()
-    bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
-                        (lambda v, t, n=name: values.__setitem__(n, v))) for name in values]
-    return Mailbox(bindings, sup, events.append), sup, events
+class Audited:
+    """A mailbox whose audit goes into a real recording (its writer process formats the
+    events); ``events()`` closes the recording and reads them back."""
+
+    def __init__(self, tmp_path, values: dict[str, float], tighten: dict[str, int] | None = None,
+                 judge=None) -> None:
+        from ehss_rt.core.recorder import Recorder
+
+        self.sup = FakeSupervisor()
+        bindings = [Binding(name, 0.0, 10.0, (lambda n=name: values[n]),
+                            (lambda v, t, n=name: values.__setitem__(n, v)),
+                            (tighten or {}).get(name, 0)) for name in values]
+        self.box = Mailbox(bindings, self.sup, judge)
+        self.path = tmp_path / "audit.ehrec"
+        self.rec = Recorder(self.path, ["t_s"], {}, rate_hz=100.0).open()
+        self.box.audit = self.rec.audit
+
+    def events(self) -> list[dict]:
+        self.rec.close()
+        with open(str(self.path) + ".events") as f:
+            return [json.loads(line) for line in f]
+
+    def close(self) -> None:
+        self.rec.close()
+        self.box.close()
+
+
+def _mailbox(values: dict[str, float], tmp_path):
+    a = Audited(tmp_path, values)
+    return a.box, a.sup, a
+
+
+def serve(box, k: int, state: int) -> int:
+    """Call the mailbox as the loop does (cycle after cycle while the request byte differs
+    from the one it returned), from cycle ``k``; returns the request seen."""
+    seen = -1
+    while seen != box.view[0]:
+        seen, _ = box.service(k, k * 0.001, state)
+        k += 1
+    return seen
 
 
 def _status(buf) -> tuple[int, int, int]:
@@ -48,41 +83,49 @@ def _status(buf) -> tuple[int, int, int]:
             struct.unpack_from("=Q", buf, ACK_CYCLE)[0])
 
 
-def test_request_applied_atomically_at_the_boundary_and_acknowledged():
+def test_request_applied_atomically_at_the_boundary_and_acknowledged(tmp_path):
     values = {"a": 1.0, "b": 2.0}
-    box, sup, events = _mailbox(values)
+    box, sup, audited = _mailbox(values, tmp_path)
     client = MailboxClient(box.name)
     try:
-        seen, state = box.view[0], sup.state
+        seen = box.view[0]
         assert box.view[0] == seen  # nothing to do: the loop's compare is false
         seq = client.submit([(0, 3.0), (1, 4.0)], "op@127.0.0.1:1")
         assert box.view[0] != seen and client.busy()
-        seen, state = box.service(7, 0.007, sup.state)
+        seen = serve(box, 6, sup.state)
         assert seen == seq and values == {"a": 3.0, "b": 4.0}
         assert _status(box.buf) == (seq, APPLIED, 7) and not client.busy()
         assert client.ack(2)["old"] == [1.0, 2.0]
-        assert [(e["name"], e["old"], e["new"], e["cycle"]) for e in events] == [
-            ("a", 1.0, 3.0, 7), ("b", 2.0, 4.0, 7)]
+        assert client.live_values(2) == [3.0, 4.0]
         # out of the loop's own range (the console should have refused it): nothing applied
         seq = client.submit([(0, 5.0), (1, 11.0)], "x")
-        box.service(8, 0.008, sup.state)
+        serve(box, 20, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_INVALID) and values["a"] == 3.0
         seq = client.submit([(5, 1.0)], "x")  # no such parameter
-        box.service(9, 0.009, sup.state)
+        serve(box, 30, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_INVALID)
         # the sequence byte wraps at 256 without a request being lost
         for i in range(300):
             seq = client.submit([(0, float(i % 10))], "x")
-            seen, state = box.service(10 + i, 0.0, sup.state)
+            seen = serve(box, 100 + 3 * i, sup.state)
             assert seen == seq == box.view[0] and values["a"] == float(i % 10)
+            if i % 100 == 99:  # the writer drains the event ring every 20 ms
+                time.sleep(0.1)
+        events = audited.events()
+        assert [(e["kind"], e["name"], e["old"], e["new"], e["cycle"], e["who"])
+                for e in events[:2]] == [("param", "a", 1.0, 3.0, 7, "op@127.0.0.1:1"),
+                                         ("param", "b", 2.0, 4.0, 7, "op@127.0.0.1:1")]
+        assert [(e["kind"], e["cycle"]) for e in events[2:4]] == [("param_refused", 21),
+                                                                 ("param_refused", 31)]
+        assert len(events) == 4 + 300 and all(e["kind"] == "param" for e in events[4:])
     finally:
         client.close()
-        box.close()
+        audited.close()
 
 
-def test_refused_while_tripped_and_the_trip_published():
+def test_refused_while_tripped_and_the_trip_published(tmp_path):
     values = {"a": 1.0}
-    box, sup, events = _mailbox(values)
+    box, sup, audited = _mailbox(values, tmp_path)
     client = MailboxClient(box.name)
     try:
         sup.state = RUNNING
@@ -90,13 +133,18 @@ def test_refused_while_tripped_and_the_trip_published():
         sup.state = TRIPPED
         sup.trip = "position_limit: 0.31 m > 0.295 m (cycle 20, t = 0.020 s)"
         seq = client.submit([(0, 2.0)], "x")
-        box.service(21, 0.021, sup.state)
+        serve(box, 20, sup.state)
         assert _status(box.buf)[:2] == (seq, REFUSED_STATE) and values["a"] == 1.0
         assert client.loop_status()["trip"].startswith("position_limit")
+        events = audited.events()
         assert [e["new"] for e in events if e["kind"] == "state"] == ["running", "tripped"]
+        assert [e.get("detail") for e in events if e["kind"] == "state"] == [None, sup.trip]
+        refused = [e for e in events if e["kind"] == "param_refused"]
+        assert [(e["name"], e["new"], e["old"]) for e in refused] == [("a", 2.0, 1.0)]
+        assert "tripped" in refused[0]["reason"]
     finally:
         client.close()
-        box.close()
+        audited.close()
 
 
 def _tunables():
@@ -261,8 +309,8 @@ def test_a_recording_written_again_starts_a_new_event_stream(tmp_path):
     for run in range(2):
         rec = Recorder(path, ["t_s", "cycle"], {}, rate_hz=100.0, overwrite=True).open()
         rec.append(0.0, 0.0)
-        rec.event({"kind": "param", "cycle": 0, "t_s": 0.0, "name": "x", "old": run,
-                   "new": run + 1, "who": "test"})
+        rec.audit.put(1, 0, 0.0, float(run), run + 1.0, b"x", b"test")
+        rec.audit.publish()
         assert rec.close() == 1
         assert [e["old"] for e in read_events(path)] == [run]
     assert events_path(path).name == "r.ehrec.events"
@@ -288,3 +336,59 @@ def test_a_live_command_limit_reaches_the_laws_anti_windup():
     for _ in range(50):
         assert abs(law.step(0.1, 0.099)) <= 5.0
     assert law.sta.v == 7.0
+
+
+def test_the_loops_judge_keeps_the_references_levels_inside_the_live_limits(tmp_path):
+    """make_judge on a live step and supervisor limits, through the loop's end of the mailbox
+    (the console's check bypassed): base 0.1 m (set at enable) + offset + amplitude beyond
+    0.295 m is refused naming safety.position_max_m; lowering the high limit below a target
+    already set, or the low limit above the base, likewise; the limits may not cross."""
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import bind, make_judge
+    from ehss_rt.core.mailbox import REFUSED_LIMITS, REFUSED_TARGET
+    from ehss_rt.reference import Step
+
+    cfg = load_config(None)
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    tunables = declared(cfg, resolved)
+    step = Step(0.1, 0.0, 0.0)
+    step.base_m = 0.1
+    sup = SimpleNamespace(state=RUNNING, trip=None, u_max=10.0, pos_min=0.005, pos_max=0.295,
+                          vel_max=0.5)
+    law = StaDo(4.7, 0.01, 1e-3, u_max_v=10.0, b0=0.0078)
+    loop = SimpleNamespace(relative_reference=True, t_enable_s=0.0)
+    box = Mailbox(bind(tunables, law, step, sup, loop), sup, *make_judge(tunables, step, loop))
+    rec_path = tmp_path / "r.ehrec"
+    from ehss_rt.core.recorder import Recorder
+
+    rec = Recorder(rec_path, ["t_s"], {}, rate_hz=100.0).open()
+    box.audit = rec.audit
+    client = MailboxClient(box.name)
+    at = {t.name: j for j, t in enumerate(tunables)}
+    try:
+        def change(**values):
+            client.submit([(at[k.replace("__", ".")], v) for k, v in values.items()], "x")
+            serve(box, 1, RUNNING)
+            return client.ack(len(values))
+
+        ack = change(reference__amplitude_m=0.2)  # 0.1 + 0.2 = 0.3 > 0.295
+        assert ack["status"] == REFUSED_TARGET and step.amplitude_m == 0.1
+        assert tunables[ack["index"]].name == "safety.position_max_m"
+        assert ack["asked"] == pytest.approx(0.3) and ack["live"] == 0.295
+        ack = change(reference__amplitude_m=0.15, reference__offset_m=0.05)
+        assert ack["status"] == REFUSED_TARGET and step.offset_m == 0.0
+        assert change(reference__amplitude_m=0.19)["status"] == APPLIED  # 0.29 m
+        ack = change(safety__position_max_m=0.25)  # below the 0.29 m target now set
+        assert ack["status"] == REFUSED_TARGET and sup.pos_max == 0.295
+        ack = change(safety__position_min_m=0.12)  # above the base level 0.1 m
+        assert ack["status"] == REFUSED_TARGET and sup.pos_min == 0.005
+        assert tunables[ack["index"]].name == "safety.position_min_m"
+        ack = change(safety__position_min_m=0.25, safety__position_max_m=0.24)
+        assert ack["status"] == REFUSED_LIMITS and (sup.pos_min, sup.pos_max) == (0.005, 0.295)
+        assert change(safety__position_max_m=0.292)["status"] == APPLIED  # above 0.29 m
+        assert client.live_values(len(tunables))[at["safety.position_max_m"]] == 0.292
+    finally:
+        client.close()
+        rec.close()
+        box.close()
