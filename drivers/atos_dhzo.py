@@ -116,8 +116,9 @@ class AtosDhzoValve(Driver):
                              min=0),
         "monitor_gain": Key(float, 1.0, "monitor volts per reference volt"),
         "monitor_tolerance_v": Key(float, 1.0, "allowed |command - monitor|", "V", min=0.0),
-        "monitor_samples": Key(int, 20, "consecutive mismatching monitor readings that are a "
-                               "fault (the spool lags the command)", min=1),
+        "monitor_samples": Key(int, 20, "mismatching monitor readings ahead of agreeing ones "
+                               "that are a fault (a leaky count: +1 per mismatch, -1 per "
+                               "agreement; the spool may lag the command for fewer)", min=1),
         **_transport_tables(),
     }
 
@@ -231,17 +232,27 @@ class AtosDhzoValve(Driver):
     def enable(self) -> None:
         if self.fault is not None or not self._opened:
             return
-        # Never enable into an active fault output or a pressed e-stop: write() only polls
-        # them every N cycles, and the valve would be live until then. (Not yet readable is
-        # not refused here: some transports answer only to a write; write() trips on it if
-        # it stays so.)
+        # Never enable into an active fault output or a pressed e-stop, nor into one that
+        # cannot be read (a module answering exception 4, a status gone quiet): write()
+        # only polls them every N cycles, and the valve would be live until then. The rule
+        # is write()'s: no answer with a transport fault is unreadable.
         transport = self.transport
-        if self.fault_every and transport.read_fault():
-            self._trip("the valve's fault output is active")
-            return
-        if self.estop_every and self._read_estop is not None and self._read_estop():
-            self._trip(ESTOP_REASON)
-            return
+        if self.fault_every:
+            active = transport.read_fault()
+            if active:
+                self._trip("the valve's fault output is active")
+                return
+            if active is None and transport.fault is not None:
+                self._trip(f"fault input unreadable: {transport.fault}")
+                return
+        if self.estop_every and self._read_estop is not None:
+            pressed = self._read_estop()
+            if pressed:
+                self._trip(ESTOP_REASON)
+                return
+            if pressed is None and transport.fault is not None:
+                self._trip(f"e-stop input unreadable: {transport.fault}")
+                return
         # Centre again first: after a disable the output may still hold the last command,
         # and the valve would jump to it the moment it is enabled.
         self.command_v = 0.0
@@ -331,12 +342,21 @@ class AtosDhzoValve(Driver):
             return True  # not wired
         m = (monitor - self.centre_v) / self.volts_per_command / self.monitor_gain
         self.monitor_v = m
-        if self.enabled and not abs(m - self.command_v) <= self.monitor_tol:  # NaN: mismatch
+        # A leaky count, not a consecutive one: +1 for a reading off by more than the
+        # tolerance, -1 (down to 0) for one that agrees. A spool stuck at centre under a
+        # sine agrees near every zero crossing; a consecutive count restarted there and
+        # never tripped. A run of monitor_samples mismatches trips as before, and so does
+        # any stretch where mismatches outnumber agreements by monitor_samples; a healthy
+        # spool's rare noisy reading drains away.
+        if not self.enabled:
+            self._mismatch = 0
+        elif not abs(m - self.command_v) <= self.monitor_tol:  # NaN: mismatch
             self._mismatch += 1
             if self._mismatch >= self.monitor_samples:
                 self._trip(f"monitor mismatch: command {self.command_v:+.3f} V, monitor "
-                           f"{m:+.3f} V for {self._mismatch} readings")
+                           f"{m:+.3f} V (mismatches ahead of agreements by "
+                           f"{self._mismatch} readings)")
                 return False
-        else:
-            self._mismatch = 0
+        elif self._mismatch:
+            self._mismatch -= 1
         return True
