@@ -15,7 +15,7 @@ The contract (docs/drivers-contract.md): every request is sent once (a retry wou
 failing link and stretch the cycle by whole timeouts); ``timeout_ms`` bounds the whole call,
 send to last byte, whatever the peer does; a reply is taken only if it answers *this*
 request (function code, unit, byte count, write echo; TCP transaction id; RTU CRC and
-alternating read length); anything else -- Modbus exception, timeout, CRC error, a foreign
+rotating read length); anything else -- Modbus exception, timeout, CRC error, a foreign
 or malformed reply, a disconnect, even a bug -- becomes a FAULT sample or a transport fault
 with the cause as its reason. Nothing raises out of ``read()``, the transport's calls or
 ``close()``; nothing reconnects inside the cycle (``open()`` does that).
@@ -23,7 +23,8 @@ with the cause as its reason. Nothing raises out of ``read()``, the transport's 
 ``[valve.modbus] read_write = true`` writes the reference with function code 23 and reads
 the sensor's registers in the same request (a shared coupler): the sensor's next ``read()``
 takes that reading, stamped when it was taken, instead of sending its own request -- one
-transaction per cycle.
+transaction per cycle -- while it is younger than one loop period plus the write's timeout
+(after a stall it sends its own request).
 """
 
 from __future__ import annotations
@@ -270,10 +271,15 @@ CONNECTION: dict[str, Any] = {
     "parity": Key(str, "N", "RTU parity", choices=("N", "E", "O")),
     "stopbits": Key(int, 1, "RTU stop bits", choices=(1, 2)),
     "bytesize": Key(int, 8, "RTU data bits", choices=(7, 8)),
-    "alternate_length": Key(bool, True, "RTU: every other register read asks for one "
-                            "register more, so a late or repeated answer to the previous "
-                            "read never passes as this one's (RTU has no transaction id); "
-                            "false for a device that refuses the register after the last"),
+    "alternate_length": Key(bool, True, "RTU: register reads rotate their length (up to "
+                            "rotation_registers more), each send taking the reply shape used "
+                            "least recently on the line, so a late, repeated or replayed "
+                            "answer never passes as this one's (RTU has no transaction id); "
+                            "false for a device that refuses the registers after the last"),
+    "rotation_registers": Key(int, 3, "RTU, alternate_length: how many registers past the "
+                              "last one a read may ask for (each read then has this many + 1 "
+                              "reply lengths; a replay is caught unless it is that many sends "
+                              "of the same read old)", min=1, max=16),
 }
 
 REGISTER_TABLES = ("input", "holding")
@@ -313,7 +319,8 @@ class ModbusBus:
     on the same endpoint share one link; each keeps its own unit id, requests and timeout.
 
     ``shared_*`` carry the position registers that the output module's FC 23 write read,
-    for the sensor's next ``read()`` (``shared_fresh`` until it takes them).
+    for the sensor's next ``read()`` (``shared_fresh`` until it takes them, and only while
+    younger than ``shared_max_age_ns``).
     """
 
     _buses: ClassVar[dict[tuple[str, str], ModbusBus]] = {}
@@ -333,6 +340,7 @@ class ModbusBus:
         self.users = 0
         self.shared_registers: list[int] = []
         self.shared_stamp_ns = 0
+        self.shared_max_age_ns = 0  # the oldest shared reading the sensor may take
         self.shared_fresh = False
 
     @classmethod
@@ -383,12 +391,12 @@ class _DigitalInput:
         "holding": (READ_HOLDING, False),
     }
 
-    def __init__(self, options: dict[str, Any], unit: int, alternate: bool) -> None:
+    def __init__(self, options: dict[str, Any], unit: int, rotate: int) -> None:
         self.kind = options["kind"]
         self.mask = options["mask"]
         self.active_low = options["active_low"]
         fc, self._bits = self.FUNCTIONS.get(self.kind, (0, False))
-        self.req = Request(unit, fc, options["address"], 1, alternate=alternate) if fc else None
+        self.req = Request(unit, fc, options["address"], 1, rotate=rotate) if fc else None
 
     @property
     def wired(self) -> bool:
@@ -403,8 +411,11 @@ class _DigitalInput:
         return raw != self.active_low, ""
 
 
-def _alternate(options: dict[str, Any]) -> bool:
-    return options["mode"] == "rtu" and options["alternate_length"]
+def _rotate(options: dict[str, Any]) -> int:
+    """How many registers more an RTU read may ask for (0: none, TCP or switched off)."""
+    if options["mode"] == "rtu" and options["alternate_length"]:
+        return int(options["rotation_registers"])
+    return 0
 
 
 class PositionLayout:
@@ -514,10 +525,10 @@ class ModbusPositionSensor(Driver):
         self.first, self.count = lay.first, lay.count
         self.status_offset, self.value_offset = lay.status_offset, lay.value_offset
         self.status_mask: int = options["status"]["fault_mask"]
-        alternate = _alternate(options)
-        self.req = Request(self.unit, lay.fc, lay.first, lay.count, alternate=alternate)
+        rotate = _rotate(options)
+        self.req = Request(self.unit, lay.fc, lay.first, lay.count, rotate=rotate)
         self.status_req = (Request(self.unit, lay.status_fc, lay.status_address, 1,
-                                   alternate=alternate) if lay.status_fc else None)
+                                   rotate=rotate) if lay.status_fc else None)
         self.sample = PositionSample()
         self.bus: ModbusBus | None = None
         self.last_raw: int | float = 0
@@ -541,8 +552,12 @@ class ModbusPositionSensor(Driver):
         mono = time.monotonic_ns
         sent = mono()
         deadline = sent + self.timeout_ns
-        if bus.shared_fresh:  # read by the valve's FC 23 write since the last read()
-            bus.shared_fresh = False
+        # Read by the valve's FC 23 write since the last read(), and still within its bound
+        # (one loop period plus the write's timeout): after a stall the reading of the old
+        # transaction is not this cycle's position -- the sensor asks for a fresh one.
+        shared = bus.shared_fresh and sent - bus.shared_stamp_ns <= bus.shared_max_age_ns
+        bus.shared_fresh = False
+        if shared:
             regs = bus.shared_registers
             stamp = bus.shared_stamp_ns
         else:
@@ -669,28 +684,32 @@ class ModbusAnalogOutput(Driver):
                 raise ConfigError(f"valve.modbus.raw_lo/raw_hi: {exc}") from None
         self.address: int = options["address"]
         unit = self.unit
-        alternate = _alternate(options)
+        rotate = _rotate(options)
         if options["read_write"]:
             lay = self._read_write_layout(options, cfg)
             self.write_req = Request(unit, READ_WRITE_REGISTERS, lay.first, lay.count,
                                      write_address=self.address, write_quantity=1,
-                                     alternate=alternate)
+                                     rotate=rotate)
         elif options["write_multiple"]:
             self.write_req = Request(unit, WRITE_REGISTERS, self.address, 1)
         else:
             self.write_req = Request(unit, WRITE_REGISTER, self.address, 1)
         self.read_write: bool = options["read_write"]
+        # FC 23: the reading is stamped mid-write and taken by the next cycle's read(): one
+        # period later, plus at most this write's timeout. Older means the loop stalled.
+        self.shared_max_age_ns = int(1e9 / cfg.get("loop", {}).get("rate_hz", 1000.0)) \
+            + self.timeout_ns
         en = options["enable"]
         self.enable_kind: str = en["kind"]
         self.enable_values = (en["off_value"], en["on_value"])
         self.enable_active_low: bool = en["active_low"]
         self.enable_req = (Request(unit, WRITE_COIL, en["address"]) if self.enable_kind == "coil"
                            else Request(unit, WRITE_REGISTER, en["address"]))
-        self.fault_in = _DigitalInput(options["fault"], unit, alternate)
-        self.estop_in = _DigitalInput(options["estop"], unit, alternate)
+        self.fault_in = _DigitalInput(options["fault"], unit, rotate)
+        self.estop_in = _DigitalInput(options["estop"], unit, rotate)
         self.monitor_table: str = mon["table"]
         self.monitor_req = (Request(unit, READ_HOLDING if mon["table"] == "holding"
-                                    else READ_INPUT, mon["address"], 1, alternate=alternate)
+                                    else READ_INPUT, mon["address"], 1, rotate=rotate)
                             if mon["table"] != "none" else None)
         self.watchdog = options["watchdog"]
         self.fault: str | None = None
@@ -769,6 +788,7 @@ class ModbusAnalogOutput(Driver):
         if self.read_write:  # the sensor's registers, for its next read()
             bus.shared_registers = req.registers
             bus.shared_stamp_ns = (sent + time.monotonic_ns()) // 2
+            bus.shared_max_age_ns = self.shared_max_age_ns
             bus.shared_fresh = True
         self.fault = None
         return True

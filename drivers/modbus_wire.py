@@ -19,10 +19,15 @@ answers a function-code-4 read), and an RTU reply is never matched at all. Here:
   for the remaining time only: the deadline is the whole request, send to last byte, and a
   reply that completes after it is refused.
 
-RTU has no transaction id. Register reads therefore alternate their length by one register
-(``Request.alternate``) so that no two consecutive requests on a line expect a reply of the
-same shape: a late or repeated answer to the previous request has another byte count or
-function code and is skipped, never taken as this one's answer.
+RTU has no transaction id. Register reads therefore rotate their length over
+``rotate + 1`` quantities (the usual one and up to ``rotate`` registers more,
+``Request.rotate``), and each send takes the length whose reply shape (unit, function code,
+byte count) was used least recently on the line (:meth:`Link.choose_shape`): a late,
+repeated or replayed answer to any of the previous requests has another shape and is
+skipped, never taken as this one's answer, unless it comes from a send of the same shape --
+for a request sent alone on its unit, ``rotate + 1`` sends of it back at the least. What
+is left (docs/drivers-contract.md): a replay exactly that far back, and a write's echo,
+which carries its address and value and nothing more.
 """
 
 from __future__ import annotations
@@ -76,11 +81,11 @@ class Request:
     """
 
     __slots__ = ("unit", "fc", "address", "quantity", "write_address", "write_quantity",
-                 "pdu", "registers", "bits", "reason", "alternate", "_long", "_value_at",
+                 "pdu", "registers", "bits", "reason", "rotate", "extra", "_value_at",
                  "_echo")
 
     def __init__(self, unit: int, fc: int, address: int, quantity: int = 1, *,
-                 write_address: int = 0, write_quantity: int = 1, alternate: bool = False
+                 write_address: int = 0, write_quantity: int = 1, rotate: int = 0
                  ) -> None:
         if not 0 <= unit <= 247 or not 0 <= address <= 0xFFFF:
             raise ValueError(f"unit {unit} / address {address} out of range")
@@ -96,9 +101,9 @@ class Request:
         self.registers = [0] * quantity if fc in REGISTER_READS else []
         self.bits = [False] * quantity if fc in BIT_READS else []
         self.reason = ""
-        # RTU: every other read asks for one register more (see the module docstring)
-        self.alternate = alternate and fc in REGISTER_READS
-        self._long = False
+        # RTU: a read may ask for up to ``rotate`` registers more (see the module docstring)
+        self.rotate = max(0, min(rotate, 125 - quantity)) if fc in REGISTER_READS else 0
+        self.extra = 0
         if fc in BIT_READS or fc in (READ_HOLDING, READ_INPUT):
             pdu = bytearray(struct.pack(">BHH", fc, address, quantity))
             self._value_at = -1
@@ -145,29 +150,26 @@ class Request:
         self._echo = bytes(self.pdu[1:5])
 
     def read_quantity(self) -> int:
-        """What this send asks for: ``quantity``, or one more on an alternate read."""
-        return self.quantity + 1 if self._long else self.quantity
+        """What this send asks for: ``quantity`` plus this send's ``extra`` registers."""
+        return self.quantity + self.extra
 
-    def next_send(self, previous_shape: int = -1) -> int:
-        """Called once per send with the shape of the line's previous request (see
-        :meth:`shape`): an alternating read asks for one register more when its usual
-        reply would look like the previous request's -- so any two consecutive requests on
-        the line, the same one repeated or two devices' reads on one unit, can never take
-        each other's replies. Returns this send's shape."""
-        if self.alternate:
-            self._long = False
-            if self.shape() == previous_shape:
-                self._long = True
-            q = self.read_quantity()
-            self.pdu[3] = (q >> 8) & 0xFF
-            self.pdu[4] = q & 0xFF
-        return self.shape()
+    def set_extra(self, extra: int) -> None:
+        """This send asks for ``extra`` registers more (0..``rotate``)."""
+        self.extra = extra
+        q = self.quantity + extra
+        self.pdu[3] = (q >> 8) & 0xFF
+        self.pdu[4] = q & 0xFF
 
-    def shape(self) -> int:
+    def shape(self, extra: int = -1) -> int:
         """What the reply looks like on an RTU line: unit, function code and (reads) the
-        byte count or (writes) the echoed address, as one int."""
-        tail = self.expected_bytes() if self.fc in BIT_READS or self.fc in REGISTER_READS \
-            else self.address
+        byte count or (writes) the echoed address, as one int -- of this send, or of a send
+        asking for ``extra`` registers more."""
+        if self.fc in BIT_READS:
+            tail = self.expected_bytes()
+        elif self.fc in REGISTER_READS:
+            tail = 2 * (self.quantity + (self.extra if extra < 0 else extra))
+        else:
+            tail = self.address
         return (self.unit << 24) | (self.fc << 16) | tail
 
     # -- the reply ----------------------------------------------------------------------------
@@ -336,7 +338,10 @@ class Link:
         self.view = memoryview(self.buf)
         self.tx = bytearray(300)
         self.txview = memoryview(self.tx)
-        self.last_shape = -1  # of the previous request sent on this line (RTU alternation)
+        # the reply shapes of the last SHAPES_KEPT requests sent on this line, a ring (RTU
+        # rotation: Request.shape); -1 is no shape
+        self.shapes = [-1] * self.SHAPES_KEPT
+        self.shapes_at = 0
 
     @property
     def connected(self) -> bool:
@@ -368,6 +373,32 @@ class Link:
         pass
 
     DRAIN_READS_MAX = 64  # a peer that floods the line cannot hold the drain
+    SHAPES_KEPT = 64  # more than the rotation of every request of a cycle can use
+
+    def choose_shape(self, req: Request) -> None:
+        """Before a send: of the lengths ``req`` may ask for, the one whose reply shape was
+        sent least recently on this line (never, or longest ago), then remember it. Any
+        reply still to come from an earlier request then has another shape, unless it is
+        older than every other candidate's last use. Allocation-free: a ring of ints."""
+        shapes = self.shapes
+        kept = self.SHAPES_KEPT
+        at = self.shapes_at
+        if req.rotate:
+            best_extra = 0
+            best_age = -1
+            for extra in range(req.rotate + 1):
+                shape = req.shape(extra)
+                age = kept  # not among the kept shapes: longer ago than any
+                for back in range(1, kept + 1):
+                    if shapes[(at - back) % kept] == shape:
+                        age = back
+                        break
+                if age > best_age:
+                    best_age = age
+                    best_extra = extra
+            req.set_extra(best_extra)
+        shapes[at] = req.shape()
+        self.shapes_at = (at + 1) % kept
 
     def _drain(self) -> bool:
         """Throw away whatever arrived since the last exchange (a late answer, a duplicate,
@@ -407,7 +438,7 @@ class Link:
         if not self._drain():
             return self.disconnected(req, "closed by the peer")
         self._before_send(deadline_ns)
-        self.last_shape = req.next_send(self.last_shape)
+        self.choose_shape(req)
         size = self._frame(req)
         out = self.txview[:size]
         fd = self.fd

@@ -107,6 +107,10 @@ class PlantModbus:
                               "transport 'modbus'")
         self.plant = plant
         ao = valve["modbus"]
+        # RTU reads may ask for up to rotation_registers more than they need (the drivers'
+        # reply matching): the registers after each field exist, as they must on the rig
+        self.read_pad = 1 + max(sensor.get("rotation_registers", 0),
+                                ao.get("rotation_registers", 0))
         self.sensor_unit: int = sensor["unit"]
         self.valve_unit: int = ao["unit"]
         # position
@@ -207,11 +211,11 @@ class PlantModbus:
         sizes: dict[int, dict[str, int]] = {}
         for unit, block, address, count in self._fields():
             per = sizes.setdefault(unit, dict.fromkeys(BLOCKS, 1))
-            per[block] = max(per[block], address + count + 1)
+            per[block] = max(per[block], address + count + self.read_pad)
         if sensor_status is not None:
             block, address = sensor_status
             per = sizes[self.sensor_unit]
-            per[block] = max(per[block], address + 2)
+            per[block] = max(per[block], address + 1 + self.read_pad)
         devices = []
         for unit, per in sizes.items():
             tables: list[list[Any]] = []

@@ -201,7 +201,7 @@ def test_a_reply_split_within_the_deadline_is_fine(mode: str) -> None:
 def test_an_old_reply_never_passes_as_the_current_one(mode: str, case: str) -> None:
     """A late answer to request k, a repeated one, or an old one ahead of the right one,
     arriving while request k+1 waits: read k+1 is OK only with k+1's data (TCP: transaction
-    id; RTU: the alternating read length)."""
+    id; RTU: the rotating read length)."""
     mischief = {"late_first": mp.only(lambda ex: ex.k == 0, mp.late(1.5 * TIMEOUT_MS * 1e-3)),
                 "duplicate": mp.duplicate(TIMEOUT_MS * 1e-3 * 0.3),
                 "replay_previous": mp.replay_previous}[case]
@@ -356,9 +356,9 @@ def _valid_rtu_answers(req: Request, buf: bytes) -> list[list[int]]:
     return out
 
 
-def _fresh(alternate: bool = True) -> Request:
-    req = Request(1, READ_HOLDING, 0, 2, alternate=alternate)
-    req.next_send(req.shape())  # the line's previous request looked like this one: 3 asked
+def _fresh() -> Request:
+    req = Request(1, READ_HOLDING, 0, 2, rotate=1)
+    req.set_extra(1)  # the line's previous request asked for 2: this send asks for 3
     return req
 
 
@@ -384,7 +384,7 @@ def _rtu_reply(req: Request, regs: list[int], unit: int | None = None) -> bytes:
        foreign=st.booleans(), cut=st.integers(0, 20))
 def test_fuzz_rtu_scanner_finds_the_answer_among_noise_and_stale_frames(
         noise: bytes, regs: list[int], old: list[int], foreign: bool, cut: int) -> None:
-    req = _fresh()  # asks for 3 registers this time (2 + the alternating one)
+    req = _fresh()  # asks for 3 registers this time (2 + the rotating one)
     assert req.read_quantity() == 3
     stale = _rtu_reply(req, old)  # the previous read's answer: 2 registers
     other = _rtu_reply(req, regs, unit=7) if foreign else b""
