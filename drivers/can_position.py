@@ -13,7 +13,11 @@ Watched every cycle, never blocking (reception: :mod:`drivers.can_bus`):
 * a boot-up message (0x700 + node, data [00]) after the node was seen: the node reset, and
   with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened;
 * the bus health from error frames (:class:`drivers.can_bus.BusHealth`): error passive or
-  bus off is a FAULT with that reason.
+  bus off is a FAULT with that reason;
+* ``rx = "poll"``: each PDO is dated between the previous empty poll and its sighting, by
+  counting event-timer periods (drivers/device_clock.py): a backlog drained after a stall is
+  dated as old as the count says, never pulled fresh; more PDOs than periods passed is a
+  FAULT (a node sending faster than configured cannot be dated), latched until reopened.
 
 Only standard-id data frames of the configured COB-IDs are read (drivers/can_bus.py).
 """
@@ -109,12 +113,17 @@ class CanPositionSensor(Driver):
         # periods later than counted restarts the estimate at the sighting. Counting on over a
         # loss would date the value up to fault_after_ms too early, and the supervisor, which
         # takes speed over the samples' own stamps, would see the whole gap's travel as a spike.
-        self.clock = DeviceClock(period_ns, min(self.fault_ns, 2 * period_ns))
+        # With rx = "poll" the previous empty poll bounds each value (device_clock.py): the
+        # stamp is pulled toward its sighting only while that bound is within stale_after_ms
+        self.clock = DeviceClock(period_ns, min(self.fault_ns, 2 * period_ns), self.stale_ns)
         self.send_slack_ns = min(period_ns, 5_000_000)
         self.shared: can_bus.SharedBus | None = None
         self.sample = PositionSample()
         self._r_restart = "SYNC restarted, waiting for its PDO"
         self._r_short = f"PDO shorter than {self.need} bytes"
+        self._r_too_fast = (f"node {self.node} sends PDOs faster than one per "
+                            f"{period_ns / 1e6:g} ms (more PDOs than time passed): their "
+                            f"values cannot be dated")
         self._reset()
 
     def _reset(self) -> None:
@@ -218,7 +227,7 @@ class CanPositionSensor(Driver):
                 # SYNC went out, so no PDO came back. Not the node's fault -- age counts again
                 # from this restart of the SYNC.
                 self.sync_restart_ns = now
-                self.clock.reset()  # the PDOs stopped with the SYNCs: no period to count
+                self.clock.restart()  # the PDOs stopped with the SYNCs: no period to count
             self.last_read_ns = now
             if self.sync_ns and now >= self.next_sync_ns:
                 # SYNC first, then drain: the reply is collected by the next cycle's read
@@ -242,6 +251,10 @@ class CanPositionSensor(Driver):
                 sample.age_ns = now - stamp if stamp else 0
                 sample.status = FAULT
                 sample.reason = hb
+            elif self.clock.too_fast:
+                sample.age_ns = now - stamp if stamp else 0
+                sample.status = FAULT
+                sample.reason = self._r_too_fast
             elif 0 < stamp < self.sync_restart_ns and now - self.sync_restart_ns <= self.fault_ns:
                 sample.age_ns = now - stamp
                 sample.status = STALE

@@ -14,26 +14,57 @@ sighting each time so that a device clock a little slower than nominal does not 
 stamps drift early.
 
 Where the driver also knows the *earliest* time a value can have been taken (a serial port
-drained empty at the previous cycle: whatever arrives now was sent after that), an 8-bit
+drained empty at the previous cycle: whatever arrives now was sent after that), the pull
+toward the sighting is made only while that bound lies within ``pull_within_ns`` of the
+sighting (the driver's stale limit): a value seen long after the bound -- a backlog drained
+after a stall, over one cycle or several -- may be as old as the bound, and a sighting says
+nothing about it, so it is dated by counting alone, never pulled fresh. And an 8-bit
 counter's wrap is resolved toward the oldest time that is consistent with both bounds, never
 toward the sighting: a value whose age cannot be known is dated as old as it may be, so a
 backlog is never reported fresh. Without that bound (CAN through a notifier thread) a sighting
 far later than predicted starts the estimate over from it.
+
+The same two bounds catch a device that converts faster than its configured period (a board
+streaming at 2 kHz read as 1 kHz): counted from the first bounded value on, the periods that
+lie between two values can take no less time than ``RATE_TOLERANCE`` short of nominal, and
+no more time than passed between the first one's earliest bound and the latest one's
+sighting. More periods than that is ``too_fast`` (latched until ``reset``): such a device's
+values cannot be dated by counting (each frame of a drained batch would advance one period
+from one sighting and look fresh), so the drivers report it as a fault.
 """
 
 from __future__ import annotations
 
+# A device's own period may be this much shorter than nominal (an RC oscillator's 1-2 %, with
+# margin), plus this many periods of jitter in when it sends, before it counts as too fast.
+RATE_TOLERANCE = 0.03
+JITTER_PERIODS = 2
+
 
 class DeviceClock:
-    __slots__ = ("period_ns", "resync_ns", "last_ns")
+    __slots__ = ("period_ns", "resync_ns", "pull_within_ns", "last_ns", "anchor_ns",
+                 "counted", "too_fast", "_min_period_ns", "_jitter_ns")
 
-    def __init__(self, period_ns: int, resync_ns: int) -> None:
+    def __init__(self, period_ns: int, resync_ns: int, pull_within_ns: int) -> None:
         self.period_ns = period_ns
         self.resync_ns = resync_ns
-        self.last_ns = 0
+        self.pull_within_ns = pull_within_ns
+        self._min_period_ns = int(period_ns * (1.0 - RATE_TOLERANCE))
+        self._jitter_ns = JITTER_PERIODS * period_ns
+        self.too_fast = False
+        self.restart()
 
     def reset(self) -> None:
+        """A new start: no previous value, no rate finding."""
+        self.too_fast = False
+        self.restart()
+
+    def restart(self) -> None:
+        """The values stopped for a known reason (nobody asked): count from the next one;
+        a rate finding stands."""
         self.last_ns = 0
+        self.anchor_ns = 0  # the earliest bound of the first value counted from (0: none)
+        self.counted = 0  # device periods since that value, as few as the counter allows
 
     def stamp(self, seen_ns: int, periods: int, wrap: int = 0, earliest_ns: int = 0) -> int:
         """The stamp of a value seen at ``seen_ns``, ``periods`` device periods after the
@@ -41,6 +72,14 @@ class DeviceClock:
         ``earliest_ns`` the earliest time the value can have been taken (0: unknown)."""
         if earliest_ns > seen_ns:
             earliest_ns = seen_ns
+        if earliest_ns:
+            if not self.anchor_ns:
+                self.anchor_ns = earliest_ns
+            elif periods > 0:
+                self.counted += periods
+                if self.counted * self._min_period_ns > \
+                        seen_ns - self.anchor_ns + self._jitter_ns:
+                    self.too_fast = True
         last = self.last_ns
         stamp = earliest_ns or seen_ns
         if last and periods > 0:
@@ -64,7 +103,11 @@ class DeviceClock:
                     if turns > 0:
                         predicted += wrap * turns * period
             if predicted <= seen_ns:
-                if earliest_ns or seen_ns - predicted <= self.resync_ns:
+                if earliest_ns:
+                    # pulled toward the sighting only while the bound is close to it
+                    stamp = predicted + ((seen_ns - predicted) >> 6) \
+                        if seen_ns - earliest_ns <= self.pull_within_ns else predicted
+                elif seen_ns - predicted <= self.resync_ns:
                     stamp = predicted + ((seen_ns - predicted) >> 6)
                 else:
                     stamp = seen_ns  # lost track (no lower bound): start over at the sighting

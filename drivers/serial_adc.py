@@ -29,7 +29,8 @@ the port (bounded: :data:`serial_link.SerialLink.MAX_DRAIN_CHUNKS`). What it gua
 Status (the age rule is :mod:`drivers.sample_age`, shared with the CAN sensor):
 
 * FAULT: port gone; NE43 current out of range; sequence counter frozen; a run of bad frames;
-  no valid frame for ``fault_after_ms``.
+  no valid frame for ``fault_after_ms``; a board streaming faster than ``stream_rate_hz``
+  (more frames counted than time passed, drivers/device_clock.py: latched until reopened).
 * STALE: the newest valid frame is older than ``stale_after_ms`` (or none yet).
 """
 
@@ -144,7 +145,9 @@ class SerialAdcSensor(Driver):
         self.poll = options["mode"] == "poll"
         self.binary = options["framing"] == "binary"
         self.period_ns = int(1e9 / options["stream_rate_hz"])
-        self.clock = DeviceClock(self.period_ns, int(options["fault_after_ms"] * 1e6))
+        # pulled toward its sighting only while the previous drain is within the stale limit
+        self.clock = DeviceClock(self.period_ns, int(options["fault_after_ms"] * 1e6),
+                                 int(options["stale_after_ms"] * 1e6))
         # A board sends a conversion within one of its periods, an adapter with the low-latency
         # flag passes it on within a millisecond or so: bounded at 5 ms for slow streams.
         self.send_slack_ns = min(self.period_ns, 5_000_000)
@@ -173,6 +176,9 @@ class SerialAdcSensor(Driver):
         self.link: serial_link.SerialLink | None = None
         # fixed reasons: built once so a stale run allocates nothing per cycle
         self._r_not_open = "port not open"
+        self._r_too_fast = (f"the board streams faster than stream_rate_hz = "
+                            f"{options['stream_rate_hz']:g} Hz (more frames than time "
+                            f"passed): its values cannot be dated")
         self._r_restart = ("polling restarted, waiting for a reply" if self.poll else
                            "reading restarted, waiting for a frame taken since")
         self._r_poll_stale = (f"poll reply timed out ({options['reply_timeout_ms']} ms); "
@@ -374,6 +380,9 @@ class SerialAdcSensor(Driver):
                 sample.status = FAULT
                 sample.reason = (f"sequence counter frozen at {self.last_seq} for "
                                  f"{self.repeats + 1} frames")
+            elif self.clock.too_fast:
+                sample.status = FAULT
+                sample.reason = self._r_too_fast
             elif self.bad_run >= self.bad_fault:
                 sample.status = FAULT
                 sample.reason = f"{self.bad_run} bad frames in a row (last: {self.last_bad})"

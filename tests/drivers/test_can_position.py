@@ -338,7 +338,7 @@ from ehss_rt.drivers.device_clock import DeviceClock  # noqa: E402
 @given(steps=st.lists(st.tuples(st.integers(0, 5_000_000), st.integers(1, 300)),
                       min_size=1, max_size=60))
 def test_device_clock_never_later_than_seen_and_monotonic(steps: list[tuple[int, int]]) -> None:
-    clock = DeviceClock(1_000_000, 50_000_000)
+    clock = DeviceClock(1_000_000, 50_000_000, 3_000_000)
     seen = 10**9
     last = 0
     for dt, periods in steps:
@@ -350,7 +350,7 @@ def test_device_clock_never_later_than_seen_and_monotonic(steps: list[tuple[int,
 
 
 def test_device_clock_spaces_a_late_burst_by_periods() -> None:
-    clock = DeviceClock(1_000_000, 50_000_000)
+    clock = DeviceClock(1_000_000, 50_000_000, 3_000_000)
     t0 = clock.stamp(10**9, 1)
     # 20 values taken 1 ms apart, all seen together 25 ms later
     stamps = [clock.stamp(10**9 + 25_000_000, 1) for _ in range(20)]
@@ -364,7 +364,7 @@ def test_device_clock_spaces_a_late_burst_by_periods() -> None:
 
 
 def test_device_clock_counter_wrap() -> None:
-    clock = DeviceClock(1_000_000, 10**9)
+    clock = DeviceClock(1_000_000, 10**9, 3_000_000)
     clock.stamp(0 + 10**9, 1, 256)
     # 300 periods later the 8-bit counter says 44: the elapsed time says one more turn
     stamp = clock.stamp(10**9 + 300_200_000, 44, 256)
@@ -378,7 +378,7 @@ def test_device_clock_with_a_drain_bound_stays_within_it_and_monotonic(
         steps: list[tuple[int, int, int]], wrap: int) -> None:
     """With the earliest time a value can have been taken (the previous drain), a stamp is
     never before it, never after the sighting, and never before the previous stamp."""
-    clock = DeviceClock(1_000_000, 50_000_000)
+    clock = DeviceClock(1_000_000, 50_000_000, 3_000_000)
     seen = 10**9
     last = 0
     for dt, periods, before in steps:

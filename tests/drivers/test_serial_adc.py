@@ -249,8 +249,11 @@ def test_stream_newest_frame_wins(port: tuple[int, str]) -> None:
 
 def test_ascii_stream_and_sequence_gaps(port: tuple[int, str]) -> None:
     master, path = port
-    with SerialAdcSensor(options(path, framing="ascii"), {}) as sensor:
+    # seq 10 then 13 at once: three conversions in the time since the open's drain, which
+    # a 1 Hz board cannot have made (too fast: a fault), a 1 kHz one can
+    with SerialAdcSensor(options(path, framing="ascii", stream_rate_hz=1000.0), {}) as sensor:
         c = counts_for(sensor, 0.2)
+        time.sleep(0.005)
         os.write(master, codec.encode_ascii(10, c) + codec.encode_ascii(13, c))
         time.sleep(0.01)
         sample = sensor.read()
