@@ -233,16 +233,20 @@ class AtosDhzoValve(Driver):
         if self.fault is not None or not self._opened:
             return
         # Never enable into an active fault output or a pressed e-stop, nor into one that
-        # cannot be read (a module answering exception 4, a status gone quiet): write()
-        # only polls them every N cycles, and the valve would be live until then. The rule
-        # is write()'s: no answer with a transport fault is unreadable.
+        # cannot be read (a module answering exception 4, a timeout): write() only polls
+        # them every N cycles, and the valve would be live until then. The rule is
+        # write()'s: no answer with a transport fault is unreadable. A transport whose
+        # inputs come only in answer to its writes (INPUTS_FOLLOW_WRITES: the serial DAC's
+        # STATUS) may not have a fresh one yet after the pause before the loop: write()
+        # trips on it if it stays so.
         transport = self.transport
+        wait_for_writes = getattr(transport, "INPUTS_FOLLOW_WRITES", False)
         if self.fault_every:
             active = transport.read_fault()
             if active:
                 self._trip("the valve's fault output is active")
                 return
-            if active is None and transport.fault is not None:
+            if active is None and transport.fault is not None and not wait_for_writes:
                 self._trip(f"fault input unreadable: {transport.fault}")
                 return
         if self.estop_every and self._read_estop is not None:
@@ -250,7 +254,7 @@ class AtosDhzoValve(Driver):
             if pressed:
                 self._trip(ESTOP_REASON)
                 return
-            if pressed is None and transport.fault is not None:
+            if pressed is None and transport.fault is not None and not wait_for_writes:
                 self._trip(f"e-stop input unreadable: {transport.fault}")
                 return
         # Centre again first: after a disable the output may still hold the last command,

@@ -32,6 +32,9 @@ INT16_MAX = 32767
 
 
 class SerialDacOutput:
+    # its fault input is the STATUS answering a DAC frame: after a pause in the writes (open
+    # to the loop's first cycles) it is not stale for a reason of the valve's (atos_dhzo)
+    INPUTS_FOLLOW_WRITES: ClassVar[bool] = True
     OPTIONS: ClassVar[dict[str, Any]] = {
         **serial_link.link_options(),
         "full_scale_v": Key(float, 10.0, "output at full_scale_counts", "V", min=0.1,

@@ -56,11 +56,13 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     "wrong_fc_reply": ("sensor_fault", "valve_fault"),
     "empty_reply": ("sensor_fault", "valve_fault"),
     "trickled_reply": ("sensor_fault", "valve_fault"),
+    "replayed_reply": ("sensor_fault", "valve_fault"),
     # matrix rows a HIL server (or the bus) produces for real; no driver wrapper can fake them
     # no fresh value arrives: whichever check sees it first -- the value stops changing
     # (frozen_cycles) or its age passes sensor.stale_after_ms / fault_after_ms
     "serial_backlog": ("sensor_frozen", "sensor_stale", "sensor_fault"),
     "late_poll_reply": ("sensor_frozen", "sensor_stale", "sensor_fault"),
+    "fast_board": ("sensor_fault",),
     "can_error_frame": ("sensor_fault", "valve_fault"),
 }
 # Faults after which the valve cannot be confirmed safe: the run must say so, with its own
@@ -82,8 +84,14 @@ REFUSED_SAFE_REASON = "injected: the module refuses the centre write and the dis
 # can_error_frame: an error frame with id 0x185 saying "error passive" (it must not become
 # node 5's position, and the bus health must trip). SLCAN has no error frames, so that one
 # enters the driver's reception queue as python-can's notifier would hand it over.
+# fast_board: the board's clock runs at twice its configured stream_rate_hz (each frame,
+# counted as one configured period, would date the values too fresh): a sensor fault.
+# replayed_reply (RTU, which has no transaction id): every reply replaced by the one the
+# module sent two requests earlier, byte for byte -- on the rig map the previous cycle's
+# answer to the same request; it must never be taken (docs/drivers-contract.md).
 PATH_KINDS = {"serial_backlog": "serial", "late_poll_reply": "serial",
-              "can_error_frame": "can"}
+              "can_error_frame": "can", "fast_board": "serial",
+              "replayed_reply": "modbus-rtu"}
 CASE_SETS = {("serial", "late_poll_reply"): ['sensor.mode="poll"']}
 BUS_FAULTS = {("can", "can_error_frame")}
 
@@ -328,10 +336,12 @@ SERVER_FAULTS = {
     ("serial", "current_out_of_range"): "ne43",
     ("serial", "serial_backlog"): "backlog",
     ("serial", "late_poll_reply"): "late_reply",
+    ("serial", "fast_board"): "fast",
     ("modbus-tcp", "safe_refused"): "exception",  # every request answered with exception 4
     **{(path, kind): server for path in ("modbus-tcp", "modbus-rtu")
        for kind, server in zip(PROTOCOL_KINDS, ("late", "wrong_fc", "empty", "trickle"),
                                strict=True)},
+    ("modbus-rtu", "replayed_reply"): "replay",
 }
 # The paths that run the protocol rows; modbus-rtu runs only them (the other faults reach
 # the loop the same way as over TCP).
@@ -347,8 +357,8 @@ RUN_S = 2.5
 def matrix_cases(paths: list[str]) -> list[tuple[str, str]]:
     cases = []
     for path in paths:
-        kinds: tuple[str, ...] = () if path in PROTOCOL_ONLY else (
-            *KINDS, *(k for k, p in PATH_KINDS.items() if p == path))
+        own = tuple(k for k, p in PATH_KINDS.items() if p == path)
+        kinds: tuple[str, ...] = own if path in PROTOCOL_ONLY else (*KINDS, *own)
         if path in PROTOCOL_PATHS:
             kinds += PROTOCOL_KINDS
         cases += [(path, kind) for kind in kinds if (path, kind) not in NOT_APPLICABLE]

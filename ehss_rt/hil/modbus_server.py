@@ -28,7 +28,11 @@ first burnout code; and four that test a client's reply checks -- late = every a
 leaves 1.5 x the client's timeout after its request (the request itself takes effect at
 once), trickle = every answer is sent byte by byte, spread over 2 x the timeout, wrong_fc =
 a read is answered with a well-formed function-6 echo and a write with a function-4 read
-reply, empty = a read is answered with a well-formed reply with byte count 0).
+reply, empty = a read is answered with a well-formed reply with byte count 0, replay = every read
+is answered with the read answer this server sent before it, byte for byte, as a gateway
+answering from a stale cache would: on the rig map (a read and a write per cycle) the
+previous cycle's answer, two requests earlier, which RTU carries no transaction id to tell
+by).
 
 Function codes: 1-6, 15, 16 and 23 (read/write multiple registers: a coupler that takes
 the valve reference and returns the position in one request, ``[valve.modbus] read_write``).
@@ -59,7 +63,7 @@ from ehss_rt.drivers.modbus_io import AnalogScale, LinearScale, RegisterCodec
 from ehss_rt.hil.core import RealTimePlant
 
 FAULT_KINDS = ("stop", "exception", "garbage", "exit", "burnout", "late", "trickle",
-               "wrong_fc", "empty")
+               "wrong_fc", "empty", "replay")
 WIRE_KINDS = ("late", "trickle")  # shaped on the way out, by the bridge in front of the server
 
 FC_READ = {1: "c", 2: "d", 3: "h", 4: "i", 23: "h"}
@@ -150,6 +154,7 @@ class PlantModbus:
         self.watchdog_s = math.inf  # armed when the client writes the watchdog register
         self.watchdog_expired = False
         self.last_request = time.monotonic()
+        self.read_answer = b""  # the last read answer, as sent correctly (fault "replay")
         # static inputs: the valve's fault output inactive, the e-stop chain closed
         self.static: dict[tuple[int, str, int], int | bool] = {}
         for name in ("fault", "estop"):
@@ -262,6 +267,11 @@ class PlantModbus:
             return data[:2] + b"\xde\xad" + data[4:]  # MBAP protocol id must be 0
         if kind in ("wrong_fc", "empty") and data:
             return self._rewrite(kind, data)
+        at = 1 if self.rtu else 7
+        if len(data) > at and data[at] in READ_REPLIES:
+            previous, self.read_answer = self.read_answer, data
+            if kind == "replay":
+                return previous
         return data
 
     def _rewrite(self, kind: str, data: bytes) -> bytes:

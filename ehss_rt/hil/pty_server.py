@@ -21,7 +21,8 @@ from typing import Any, TextIO
 
 from ehss_rt.hil.core import RealTimePlant
 
-SERIAL_FAULTS = ("exit", "stop", "garbage", "ne43", "freeze_seq", "backlog", "late_reply")
+SERIAL_FAULTS = ("exit", "stop", "garbage", "ne43", "freeze_seq", "backlog", "late_reply",
+                 "fast")
 CAN_FAULTS = ("exit", "stop", "heartbeat_lost", "node_reset", "foreign_frames")
 
 

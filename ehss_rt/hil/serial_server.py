@@ -15,7 +15,9 @@ broken wire), ``freeze_seq`` (the sequence counter stops while values keep comin
 ``backlog`` (the board's transmitter stalls for 600 ms at a time and then releases everything
 it held at once: a burst of old frames, more than the pty takes at 1 kHz, as after a USB
 adapter's hiccup), ``late_reply`` (every poll is answered 12 ms late: after the driver's
-reply timeout, so the reply belongs to an older poll than the one outstanding).
+reply timeout, so the reply belongs to an older poll than the one outstanding), ``fast`` (the
+board's clock runs at twice ``stream_rate_hz``: a board configured otherwise than the driver
+says, each of whose frames the driver would count as one configured period).
 
 Poll replies: a binary REQUEST's reply carries the request's sequence number (so a reply
 names the poll it answers), and so does an ASCII ``?<seq>`` poll's reply line.
@@ -91,6 +93,8 @@ class SerialBoard:
         self.seq = 0
         self.next_sample = 0.0
         self.grid0 = 0.0  # the board clock's zero: conversion slot k is at grid0 + k period
+        self.slot0 = 0  # the slot number at grid0 (fault "fast" restarts the grid)
+        self.fast = False
         self.replies_due: list[tuple[float, int | None]] = []  # (due, request seq)
         self.held = bytearray()  # fault "backlog": what the stalled transmitter holds
         self.hold_until = 0.0
@@ -161,11 +165,17 @@ class SerialBoard:
         if self.fault.active("stop", t):
             self.replies_due.clear()
             return
+        if self.fault.active("fast", t) and not self.fast:
+            # the board's clock at twice the configured rate from now on, its counter going on
+            self.fast = True
+            self.slot0 += int((now - self.grid0) / self.period) + 1
+            self.grid0 = self.next_sample = now
+            self.period /= 2.0
         if not self.poll and now >= self.next_sample:
             # one frame for the newest slot; slots missed while this process was not
             # scheduled are skipped, not sent late in a burst
             slot = int((now - self.grid0) / self.period)
-            self.out += self._sample_bytes(now, slot)
+            self.out += self._sample_bytes(now, self.slot0 + slot)
             self.next_sample = self.grid0 + (slot + 1) * self.period
         while self.replies_due and self.replies_due[0][0] <= now:
             _, request_seq = self.replies_due.pop(0)
