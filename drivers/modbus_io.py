@@ -440,6 +440,21 @@ class PositionLayout:
                 self.status_offset = st["address"] - lo_addr
             else:
                 self.status_fc = READ_HOLDING if st["table"] == "holding" else READ_INPUT
+        # A sequence register (a scratch holding register next to the position): the read
+        # becomes FC 23, writing a new number into it and reading it back with the position
+        self.sequence_offset = -1
+        seq = options.get("sequence_register", -1)
+        if seq >= 0:
+            lo = min(self.first, seq)
+            hi = max(self.first + self.count, seq + 1)
+            if options["table"] != "holding" or hi - lo > self.SPAN_MAX:
+                raise ConfigError(f"sensor.sequence_register: {seq} must be a holding register "
+                                  f"within {self.SPAN_MAX} of the position (sensor.table = "
+                                  f"'holding'): one FC 23 request writes and reads it")
+            if self.status_offset >= 0:
+                self.status_offset += self.first - lo
+            self.first, self.count = lo, hi - lo
+            self.sequence_offset = seq - lo
         self.value_offset: int = options["address"] - self.first
 
 
@@ -484,6 +499,12 @@ class ModbusPositionSensor(Driver):
                              optional=True),
         "raw_valid_max": Key(float, None, "raw above this is a fault (none: no check)",
                              optional=True),
+        "sequence_register": Key(int, -1, "a spare holding register next to the position "
+                                 "(within 16) that the driver may write: each read is then "
+                                 "FC 23, writing a new number into it and reading it back, so "
+                                 "no earlier request's reply can pass as this one's however "
+                                 "late (RTU has no transaction id); -1: none", min=-1,
+                                 max=65535),
         "status": {
             "table": Key(str, "none", "module / channel status register (none: no status)",
                          choices=("none", *REGISTER_TABLES)),
@@ -526,7 +547,13 @@ class ModbusPositionSensor(Driver):
         self.status_offset, self.value_offset = lay.status_offset, lay.value_offset
         self.status_mask: int = options["status"]["fault_mask"]
         rotate = _rotate(options)
-        self.req = Request(self.unit, lay.fc, lay.first, lay.count, rotate=rotate)
+        if lay.sequence_offset >= 0:
+            self.req = Request(self.unit, READ_WRITE_REGISTERS, lay.first, lay.count,
+                               write_address=lay.first + lay.sequence_offset, rotate=rotate)
+            self.req.echo_at = lay.sequence_offset
+        else:
+            self.req = Request(self.unit, lay.fc, lay.first, lay.count, rotate=rotate)
+        self.sequence = 0  # the number the next read writes into the sequence register
         self.status_req = (Request(self.unit, lay.status_fc, lay.status_address, 1,
                                    rotate=rotate) if lay.status_fc else None)
         self.sample = PositionSample()
@@ -562,6 +589,10 @@ class ModbusPositionSensor(Driver):
             stamp = bus.shared_stamp_ns
         else:
             req = self.req
+            if req.echo_at >= 0:  # a number this reply must carry back (1..0xFFFF)
+                self.sequence = self.sequence % 0xFFFF + 1
+                req.set_word(self.sequence)
+                req.echo_value = self.sequence
             if not bus.request(req, deadline, self.timeout_ms):
                 sample.fault(req.reason)
                 return sample

@@ -27,7 +27,9 @@ repeated or replayed answer to any of the previous requests has another shape an
 skipped, never taken as this one's answer, unless it comes from a send of the same shape --
 for a request sent alone on its unit, ``rotate + 1`` sends of it back at the least. What
 is left (docs/drivers-contract.md): a replay exactly that far back, and a write's echo,
-which carries its address and value and nothing more.
+which carries its address and value and nothing more. An FC 23 request can close the first
+entirely: it writes a new number into a register it also reads (``Request.echo_at``), and
+only a reply carrying that number back answers it.
 """
 
 from __future__ import annotations
@@ -81,8 +83,8 @@ class Request:
     """
 
     __slots__ = ("unit", "fc", "address", "quantity", "write_address", "write_quantity",
-                 "pdu", "registers", "bits", "reason", "rotate", "extra", "_value_at",
-                 "_echo")
+                 "pdu", "registers", "bits", "reason", "rotate", "extra", "echo_at",
+                 "echo_value", "_value_at", "_echo")
 
     def __init__(self, unit: int, fc: int, address: int, quantity: int = 1, *,
                  write_address: int = 0, write_quantity: int = 1, rotate: int = 0
@@ -104,6 +106,10 @@ class Request:
         # RTU: a read may ask for up to ``rotate`` registers more (see the module docstring)
         self.rotate = max(0, min(rotate, 125 - quantity)) if fc in REGISTER_READS else 0
         self.extra = 0
+        # FC 23 writing a sequence number into a register it also reads: the reply must
+        # carry the number this send wrote (``echo_at``: its index in the read, -1: none)
+        self.echo_at = -1
+        self.echo_value = 0
         if fc in BIT_READS or fc in (READ_HOLDING, READ_INPUT):
             pdu = bytearray(struct.pack(">BHH", fc, address, quantity))
             self._value_at = -1
@@ -221,10 +227,17 @@ class Request:
             bits = self.bits
             for i in range(self.quantity):
                 bits[i] = bool((buf[at + (i >> 3)] >> (i & 7)) & 1)
-        else:
-            regs = self.registers
-            for i in range(self.quantity):
-                regs[i] = (buf[at + 2 * i] << 8) | buf[at + 2 * i + 1]
+            return OK
+        k = self.echo_at
+        if k >= 0:
+            seq = (buf[at + 2 * k] << 8) | buf[at + 2 * k + 1]
+            if seq != self.echo_value:
+                self.reason = (f"bad response: sequence register reads {seq} for "
+                               f"{self.echo_value} (an earlier request's reply)")
+                return FAULT
+        regs = self.registers
+        for i in range(self.quantity):
+            regs[i] = (buf[at + 2 * i] << 8) | buf[at + 2 * i + 1]
         return OK
 
 

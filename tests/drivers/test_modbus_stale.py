@@ -8,14 +8,28 @@ so each accepted value names the request it belonged to.
 
 from __future__ import annotations
 
+import struct
 import time
 
 import pytest
 from ehss_rt.drivers.base import OK
+from ehss_rt.drivers.modbus_io import ModbusPositionSensor
+from ehss_rt.drivers.modbus_wire import OK as WIRE_OK
+from ehss_rt.drivers.modbus_wire import (
+    READ_COILS,
+    READ_HOLDING,
+    READ_INPUT,
+    READ_WRITE_REGISTERS,
+    WRITE_REGISTER,
+    Link,
+    Request,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from peers import modbus_peers as mp
-from test_modbus_hostile import FC23, FIRST, Rig
+from test_modbus_hostile import FC23, FIRST, Rig, config
+
+from ehss_rt.config import ConfigError
 
 ROTATION = 3  # rotation_registers, the default: each read has 4 reply lengths
 
@@ -138,15 +152,6 @@ def test_fuzz_a_read_reuses_a_reply_length_only_after_all_its_others(
     """Any interleaving of a rotating read with other requests on the unit (a write, a read
     of the other table, a coil read): the read's sends of one reply length are at least
     rotate + 1 of its sends apart, and every send asks for quantity..quantity + rotate."""
-    from ehss_rt.drivers.modbus_wire import (
-        READ_COILS,
-        READ_HOLDING,
-        READ_INPUT,
-        WRITE_REGISTER,
-        Link,
-        Request,
-    )
-
     line = Link("fuzz")
     read = Request(1, READ_HOLDING, 0, quantity, rotate=rotate)
     others = [Request(1, WRITE_REGISTER, 20), Request(1, READ_INPUT, 5, 1, rotate=rotate),
@@ -163,3 +168,51 @@ def test_fuzz_a_read_reuses_a_reply_length_only_after_all_its_others(
         if q in asked[:i]:
             last = max(j for j in range(i) if asked[j] == q)
             assert i - last >= rotate + 1, asked
+
+
+# -- a sequence register: no replay at all -----------------------------------------------------
+
+SEQUENCE = ("sensor.sequence_register=5",)
+
+
+@pytest.mark.parametrize("late", [1, 2, 3, 8, 16])
+def test_rtu_with_a_sequence_register_no_replay_is_taken_however_late(late: int) -> None:
+    """With a spare holding register next to the position, each read is FC 23 writing a new
+    number into it and reading it back (the spec: the write is done before the read), so a
+    reply from any earlier request carries another number -- even one a full rotation old
+    (8 requests on this map), which the length alone lets through."""
+    with Rig("rtu", replay(late, then_honest=True), *SEQUENCE, valve=True) as rig:
+        got = _rig_map_cycles(rig, 12)
+        reads = [pdu for _, _, pdu in rig.peer.requests if pdu[0] != 6]
+    assert [k for k, v in got if k != v] == [], got
+    assert len(got) >= 10
+    assert all(pdu[0] == 23 for pdu in reads)  # every position read carried a number
+    numbers = [int.from_bytes(pdu[10:12], "big") for pdu in reads]
+    assert len(set(numbers)) == len(numbers)  # never the same twice
+
+
+def test_a_sequence_register_must_sit_by_the_position_in_holding_registers() -> None:
+    for bad in (('sensor.table="input"', "sensor.sequence_register=1"),
+                ("sensor.sequence_register=40",)):
+        cfg = config("rtu", "/dev/null", *bad)
+        with pytest.raises(ConfigError, match="sequence_register"):
+            ModbusPositionSensor(cfg["sensor"], cfg)
+
+
+@settings(max_examples=300, deadline=None)
+@given(regs=st.lists(st.integers(0, 0xFFFF), min_size=4, max_size=4),
+       number=st.integers(1, 0xFFFF), at=st.integers(0, 3))
+def test_fuzz_a_reply_is_taken_only_with_the_number_it_was_sent(
+        regs: list[int], number: int, at: int) -> None:
+    """FC 23 with a sequence register: any well-formed reply is OK exactly when the register
+    at the sequence's place holds the number this send wrote; its values are then the
+    reply's, else nothing is taken."""
+    req = Request(1, READ_WRITE_REGISTERS, 0, 4, write_address=at)
+    req.echo_at = at
+    req.echo_value = number
+    req.set_word(number)
+    before = list(req.registers)
+    pdu = bytes([23, 8]) + struct.pack(">4H", *regs)
+    verdict = req.check(pdu, 0, len(pdu))
+    assert (verdict == WIRE_OK) == (regs[at] == number)
+    assert req.registers == (regs if verdict == WIRE_OK else before)
