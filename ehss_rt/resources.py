@@ -18,10 +18,8 @@ def config_path(name: str | Path, base_dir: Path | None = None) -> Path:
         return path
     if base_dir is not None and (base_dir / path).is_file():
         return base_dir / path
-    try:
-        shipped = resources.files("ehss_rt.config_data") / path.name
-    except ModuleNotFoundError:  # running from a checkout that is not installed
-        shipped = Path(__file__).resolve().parent.parent / "config" / path.name
+    # installed, or a checkout (ehss_rt/__init__.py maps its config/ to this name)
+    shipped = resources.files("ehss_rt.config_data") / path.name
     if shipped.is_file():
         return Path(str(shipped))
     raise FileNotFoundError(f"config file not found: {name}")

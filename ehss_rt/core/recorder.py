@@ -412,7 +412,7 @@ class Recorder:
         self._ctrl = shm.buf[:CONTROL_BYTES].cast("Q")
         self._ring = shm.buf[RING_OFFSET:size]
         env = dict(os.environ)
-        root = Path(__file__).resolve().parent.parent
+        root = Path(__file__).resolve().parents[2]  # ehss_rt/core/ -> the checkout's root
         if not {"site-packages", "dist-packages"}.intersection(root.parts):
             # A checkout that may not be installed: make -m find it. Never for an installed
             # package: PYTHONPATH goes before the stdlib, and site-packages there could
