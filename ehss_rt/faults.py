@@ -404,6 +404,7 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
     row: dict[str, Any] = {"path": path, "fault": kind,
                            "injected_by": "server" if server_fault else
                            ("bus" if bus_fault else "wrapper")}
+    t_start_s = time.monotonic()
     try:
         if cfg["hil"]["server"]:
             from ehss_rt.hil.launch import start_server
@@ -472,13 +473,10 @@ def run_case(path: str, kind: str, workdir: Any, stop_baseline: int = 0) -> dict
         row["valve_safe_reported"] = bool(
             trip and trip.get("valve_safe_confirmed") is False and trip.get("valve_safe_reason")
             and not result.valve_safe_confirmed)
-    # Did this shared machine stall the loop (skipped periods or an overrun) between just
-    # before the fault and its detection? A failed row that did says more about the VM than
-    # about the fault (the tests run such a row once more; docs/benchmarks.md).
-    k_end = trip["cycle"] if trip else fault_cycle + limit
-    near = (cols["cycle"] >= fault_cycle - 2) & (cols["cycle"] <= k_end + 2)
-    row["stalled_near_fault"] = bool(near.any() and (
-        np.ptp(cols["skipped"][near]) > 0 or np.ptp(cols["overruns"][near]) > 0))
+    # When the case ran (CLOCK_MONOTONIC, system-wide): a test may excuse a timing failure
+    # only with a stall it measured from another process in this window, never with the
+    # loop's own overrun or skip counters, which the faults themselves (driver timeouts) move.
+    row["monotonic_s"] = [t_start_s, time.monotonic()]
     row["pass"] = bool(
         trip and row["trip"] in expected
         and row["exit_code"] == (expected_exit or TRIP_EXIT_CODES.get(row["trip"] or ""))

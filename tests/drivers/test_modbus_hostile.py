@@ -10,7 +10,6 @@ a test can tell which request an accepted reply belonged to.
 from __future__ import annotations
 
 import struct
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from peers import modbus_peers as mp
 from peers.modbus_spec import Device, crc16, mbap_adu, rtu_adu
+from stall_meter import StallMeter
 
 from ehss_rt.config import load_config
 
@@ -45,33 +45,6 @@ TIMEOUT_MS = 100.0
 BOUND_S = TIMEOUT_MS * 1e-3 * 1.5 + 0.05
 
 
-class StallMeter:
-    """The longest time this process was not scheduled during a call, seen by a thread that
-    asks to wake every millisecond. A driver that blocks too long in a wait leaves the thread
-    ticking (no stall: the bound stays as documented); a VM or host that stops the whole
-    process (this shared machine does, for 50..150 ms) shows as a gap, which is not the
-    driver's doing and is added to the bound."""
-
-    def __init__(self) -> None:
-        self.longest_s = 0.0
-        self._run = True
-        self._thread = threading.Thread(target=self._tick, daemon=True)
-
-    def _tick(self) -> None:
-        last = time.monotonic()
-        while self._run:
-            time.sleep(0.001)
-            now = time.monotonic()
-            self.longest_s = max(self.longest_s, now - last - 0.001)
-            last = now
-
-    def __enter__(self) -> StallMeter:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._run = False
-        self._thread.join()
 FIRST = 1001  # the value the peer puts into its answer to request 0
 
 SENSOR = ('sensor.table="holding"', "sensor.address=0", 'sensor.format="uint16"',
@@ -117,6 +90,10 @@ class Rig:
         self.ao = ModbusAnalogOutput(self.cfg["valve"]["modbus"], self.cfg) if valve else None
 
     def __enter__(self) -> Rig:
+        # A stall of the whole machine (not the driver's doing) is added to the bound; it is
+        # measured by a separate process, so a driver holding the GIL or spinning excuses
+        # nothing.
+        self.meter = StallMeter().__enter__()
         self.sensor.open()
         if self.ao is not None:
             self.ao.open()
@@ -127,28 +104,29 @@ class Rig:
         if self.ao is not None:
             self.ao.close()
         self.peer.stop()
+        self.meter.__exit__()
 
     def read(self) -> tuple[int, str, int, float]:
         """(status, reason, raw, seconds the call blocked)."""
-        with StallMeter() as stall:
-            t0 = time.monotonic()
-            s = self.sensor.read()
-            dt = time.monotonic() - t0
-        assert dt <= BOUND_S + stall.longest_s, (
+        t0 = time.monotonic()
+        s = self.sensor.read()
+        dt = time.monotonic() - t0
+        stall_s = self.meter.longest_between(t0, t0 + dt)
+        assert dt <= BOUND_S + stall_s, (
             f"read() blocked {dt * 1e3:.1f} ms (timeout {TIMEOUT_MS} ms, "
-            f"process stalled {stall.longest_s * 1e3:.1f} ms)")
+            f"machine stalled {stall_s * 1e3:.1f} ms)")
         raw = round(s.position_m * 1e6) if s.position_m == s.position_m else -1
         return s.status, s.reason, raw, dt
 
     def write(self, volts: float) -> tuple[bool, str | None]:
         assert self.ao is not None
-        with StallMeter() as stall:
-            t0 = time.monotonic()
-            ok = self.ao.write_volts(volts)
-            dt = time.monotonic() - t0
-        assert dt <= BOUND_S + stall.longest_s, (
-            f"write_volts() blocked {dt * 1e3:.1f} ms (process stalled "
-            f"{stall.longest_s * 1e3:.1f} ms)")
+        t0 = time.monotonic()
+        ok = self.ao.write_volts(volts)
+        dt = time.monotonic() - t0
+        stall_s = self.meter.longest_between(t0, t0 + dt)
+        assert dt <= BOUND_S + stall_s, (
+            f"write_volts() blocked {dt * 1e3:.1f} ms (machine stalled "
+            f"{stall_s * 1e3:.1f} ms)")
         return ok, self.ao.fault
 
 

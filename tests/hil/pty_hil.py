@@ -6,12 +6,14 @@ import json
 import subprocess
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 from ehss_rt.drivers.base import FAULT, OK
+from stall_meter import STALL_S, StallMeter, StallRetry
 
 from ehss_rt import drivers
 from ehss_rt.config import load_config
@@ -135,10 +137,10 @@ def gap_to_bench(recording: Path, rate_hz: float, cwd: Path) -> tuple[float, flo
     return float(gap[worst]), float(t_hil[keep][worst]), float(t_hil[-1])
 
 
-# Trips that say the machine stalled (every process on it), not that the I/O path failed: a
-# shared 2-core VM stops everything for 50-150 ms now and then. Runs are retried for those
-# only: no fresh sample, overruns, or a request to the local server that timed out (100 ms on
-# loopback or a pty is a stalled machine, not a slow device).
+# Trips that a stalled machine can cause by itself (a shared 2-core VM stops everything for
+# 50-150 ms now and then): no fresh sample, overruns, or a request to the local server that
+# timed out (100 ms on loopback or a pty is a stalled machine, not a slow device). A run that
+# ends in one is retried only when a separate process measured the stall (tests/stall_meter).
 ENVIRONMENT_TRIPS = ("sensor_stale", "overrun")
 
 
@@ -164,22 +166,30 @@ def follows_the_bench(config: str, cwd: Path) -> tuple[dict[str, Any], Path]:
     """The closed loop through ``ehss-rt run CONFIG`` must track the in-process bench to
     within TRAJECTORY_BAND_M at every matching instant of its 10 s. A run that tripped on a
     stalled machine, or strayed while it stalled (skipped periods), is run again, at most
-    three runs in all; the last one is judged."""
+    three runs in all, only when the stall meter (a separate process) measured a stall
+    during it; every retry is reported as a StallRetry warning; the last run is judged."""
     rate_hz = load_config(CONFIG / config)["loop"]["rate_hz"]
     history = []
     for attempt in (1, 2, 3):
         rx, rec = cwd / f"rx{attempt}.csv", cwd / f"run{attempt}.ehrec"
-        summary = closed_loop_run(config, rx, cwd, rec)
+        t0_s = time.monotonic()
+        with StallMeter() as meter:
+            summary = closed_loop_run(config, rx, cwd, rec)
+        stall = meter.stall_in(t0_s, time.monotonic(), at_least_s=STALL_S)
         trip = summary["trip"]
         if trip is None:
             gap, at_s, covered_s = gap_to_bench(rec, rate_hz, cwd)
-            history.append((attempt, None, summary["skipped"], round(gap * 1e3, 3)))
+            history.append((attempt, None, summary["skipped"], round(gap * 1e3, 3), stall))
             if gap <= TRAJECTORY_BAND_M or summary["skipped"] == 0:
                 break
         else:
-            history.append((attempt, trip["kind"], summary["skipped"], None))
+            history.append((attempt, trip["kind"], summary["skipped"], None, stall))
             if not is_environment_trip(trip):
                 break
+        if stall is None or attempt == 3:
+            break
+        warnings.warn(StallRetry(f"{config}: closed-loop run {attempt} run again ("
+                                 f"{history[-1]}) while {stall}"), stacklevel=2)
     assert trip is None, (trip, history)
     assert summary["_returncode"] == 0
     # The run covered the 10 s less start-up (the sensor gate, 10 cycles) and the tail.

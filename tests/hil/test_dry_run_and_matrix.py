@@ -4,10 +4,12 @@ passes on every HIL path, judged row by row here rather than by the matrix's own
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import pytest
 from received_csv import read_received
+from stall_meter import STALL_S, StallMeter, StallRetry
 
 from ehss_rt.faults import EXPECTED_EXIT, EXPECTED_EXIT_BY_SERVER, KINDS, run_case
 
@@ -35,35 +37,68 @@ def test_a_dry_run_never_sends_a_non_zero_reference(cli, tmp_path: Path, config:
     assert all(r.volts == 0.0 and not r.enabled for r in rows), rows[:10]
 
 
-def _tripped_before_the_fault(row: dict) -> bool:
-    after = row.get("detected_after_cycles")
-    return after is not None and after < 0 and row["trip"] in ("sensor_stale", "sensor_frozen",
-                                                               "overrun")
+def _safe_state_failed(row: dict) -> bool:
+    """A field no stall excuses: the valve not made safe at once, not left at 0 V, not
+    reported, the recording damaged, the row broken."""
+    if "error" in row or not row.get("recording_intact"):
+        return True
+    if row.get("trip") is None:
+        return False  # nothing tripped (a late detection, judged as timing)
+    if not row.get("valve_safe_within_one_cycle"):
+        return True
+    if row["fault"] == "safe_refused":
+        return not row.get("valve_safe_reported")
+    return row.get("valve_volts_after_trip") != 0.0 or row.get("server_final_volts") not in (
+        None, 0.0)
 
 
-def _failed_in_a_stall(row: dict) -> bool:
-    """Failed, and the loop skipped periods or overran around the fault (not a timing fault,
-    whose overruns are the fault itself)."""
-    return (not row.get("pass") and bool(row.get("stalled_near_fault"))
-            and "overrun" not in row.get("expected_trip", ""))
+def _excused_by_a_stall(row: dict, meter: StallMeter) -> str | None:
+    """Why a failed row may run again: a stall the separate meter measured while it ran, and
+    only when its failure is one of timing (trip kind, detection delay, the exit code that
+    follows the trip), never a safe-state field."""
+    if row.get("pass") or _safe_state_failed(row) or "monotonic_s" not in row:
+        return None
+    return meter.stall_in(*row["monotonic_s"], at_least_s=STALL_S)
+
+
+def test_a_row_runs_again_only_on_a_measured_stall_and_never_for_a_safe_state_field():
+    """The retry rule itself, on rows as the matrix writes them."""
+    late = {"path": "modbus-tcp", "fault": "late_reply", "pass": False,
+            "trip": "sensor_stale", "detected_after_cycles": -3, "exit_code": 4,
+            "recording_intact": True, "valve_safe_within_one_cycle": True,
+            "valve_volts_after_trip": 0.0, "server_final_volts": 0.0, "monotonic_s": [10, 12]}
+    stalled = StallMeter(gaps=[(11.0, 11.05)])  # 49 ms late inside the row's window
+    elsewhere = StallMeter(gaps=[(20.0, 20.05)])
+    assert _excused_by_a_stall(late, stalled)
+    assert _excused_by_a_stall(late, elsewhere) is None  # no stall while the row ran
+    assert _excused_by_a_stall(late | {"pass": True}, stalled) is None
+    for unsafe in ({"valve_volts_after_trip": 1.5}, {"valve_safe_within_one_cycle": False},
+                   {"server_final_volts": float("nan")}, {"recording_intact": False},
+                   {"error": "OSError"}):
+        assert _excused_by_a_stall(late | unsafe, stalled) is None, unsafe
 
 
 def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
-    proc = cli("faults", "--paths", ",".join(HIL_PATHS), "--json", timeout=600)
+    with StallMeter() as meter:
+        proc = cli("faults", "--paths", ",".join(HIL_PATHS), "--json", timeout=600)
     rows = json.loads(proc.stdout)
-    retried = []
+    failed_first = {(r["path"], r["fault"]) for r in rows if not r["pass"]}
+    retried = set()
     for n, r in enumerate(rows):
-        # A staleness or overrun trip *before* the fault was injected, or a failure with the
-        # loop stalled around the fault, is the shared machine stalling (on a loaded VM the
-        # CAN path's samples can stop for longer than the 50-cycle frozen check:
-        # docs/benchmarks.md), not the fault under test: run that case again, at most twice;
-        # the last run is judged below like the rest.
+        # A timing failure while a separate process measured the machine stalled is run
+        # again, at most twice, each retry reported; the last run is judged below.
+        seen_by = meter
         for _ in range(2):
-            if not (_tripped_before_the_fault(rows[n]) or _failed_in_a_stall(rows[n])):
+            why = _excused_by_a_stall(rows[n], seen_by)
+            if why is None:
                 break
-            retried.append((r["path"], r["fault"], rows[n]["trip"],
-                            rows[n]["detected_after_cycles"]))
-            rows[n] = run_case(r["path"], r["fault"], tmp_path)
+            retried.add((r["path"], r["fault"]))
+            warnings.warn(StallRetry(
+                f"fault matrix row {r['path']}/{r['fault']} run again: it failed "
+                f"(trip {rows[n]['trip']}, detected after {rows[n]['detected_after_cycles']} "
+                f"cycles, exit {rows[n]['exit_code']}) while {why}"), stacklevel=1)
+            with StallMeter() as seen_by:
+                rows[n] = run_case(r["path"], r["fault"], tmp_path)
     # Every path ran: all the fault kinds, less the one a path cannot carry (a 4-20 mA
     # current out of range needs an analogue input: the serial ADC has one, Modbus TCP's
     # register and CANopen's position object do not).
@@ -73,8 +108,8 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
         assert missing <= ({"current_out_of_range"} if path != "serial" else set()), (path,
                                                                                      missing)
     for r in rows:
-        case = (r["path"], r["fault"], "retried" if any(
-            (r["path"], r["fault"]) == x[:2] for x in retried) else "first run")
+        case = (r["path"], r["fault"],
+                "retried" if (r["path"], r["fault"]) in retried else "first run")
         assert "error" not in r, (case, r.get("error"))
         # the matrix's own verdict (its decisive fields spelt out: pytest cuts a long dict);
         # then each part of it here
@@ -100,4 +135,7 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
         # The plant server's own log (the peer, not the driver): what the valve was left at.
         final = r.get("server_final_volts")
         assert final is None or final == 0.0, (case, final)
-    assert proc.returncode == 0 or retried
+    # The matrix's own verdict stands: it failed exactly when a row did, and every row it
+    # failed was run again on a measured stall (and then passed, above).
+    assert (proc.returncode == 0) == (not failed_first), (proc.returncode, failed_first)
+    assert failed_first <= retried, failed_first - retried
