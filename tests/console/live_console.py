@@ -176,11 +176,23 @@ CHROMEDRIVER = shutil.which("chromedriver") or (
     "/usr/bin/chromedriver" if Path("/usr/bin/chromedriver").exists() else None)
 
 
+# Set by .ci/run: there a missing browser fails the run instead of skipping its tests (CI
+# that passes without having run them says nothing about the page).
+REQUIRE_BROWSER = "EHSS_RT_REQUIRE_BROWSER"
+
+
+def browser_missing(reason: str) -> None:
+    """Skip, or fail where the environment says the browser is required."""
+    if os.environ.get(REQUIRE_BROWSER) == "1":
+        pytest.fail(f"{reason}, and {REQUIRE_BROWSER}=1 requires it", pytrace=False)
+    pytest.skip(reason)
+
+
 @pytest.fixture
 def browser():
     if not (CHROMIUM and CHROMEDRIVER):
-        pytest.skip("Debian's chromium and chromium-driver are not installed "
-                    "(apt-get install chromium chromium-driver; .ci/run does this)")
+        browser_missing("Debian's chromium and chromium-driver are not installed "
+                        "(apt-get install chromium chromium-driver; .ci/run does this)")
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
