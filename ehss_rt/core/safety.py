@@ -188,7 +188,9 @@ class Supervisor:
             velocity = (position - last) * 1e9 / elapsed_ns
         else:  # the same stamp: the same sample, so a moved value is no physical motion
             velocity = 0.0 if position == last else BIG
-        if velocity != velocity:  # a non-finite position, already noted in a dry run
+        if velocity != velocity or not -BIG < position < BIG:
+            # A non-finite position (or none finite yet), already noted in a dry run: no speed
+            # from it (inf - x would read as one, NaN - x as none).
             velocity = 0.0
         if not -self.vel_max <= velocity <= self.vel_max:  # NaN fails too
             bad = self._trip("velocity_limit", f"velocity {velocity:.4f} m/s beyond "

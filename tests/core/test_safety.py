@@ -138,24 +138,6 @@ def test_frozen_value_trips_after_n_unchanged_cycles(n: int):
     assert sup.state == TRIPPED and sup.trip.kind == "sensor_frozen"
 
 
-@given(u=st.floats(-1e6, 1e6), u_max=st.floats(0.1, 10.0))
-def test_command_never_exceeds_the_clamp(u: float, u_max: float):
-    sup = Supervisor(safety(u_max_v=u_max, startup_ramp_s=0.0), DT, Valve())
-    sample = PositionSample()
-    k = running(sup, sample)
-    out = sup.check(k, 0.0, sample, u)
-    assert abs(out) <= u_max
-
-
-@given(slew=st.floats(1.0, 1000.0))
-def test_slew_limit(slew: float):
-    sup = Supervisor(safety(slew_v_per_s=slew, startup_ramp_s=0.0), DT, Valve())
-    sample = PositionSample()
-    k = running(sup, sample)
-    out = sup.check(k, 0.0, sample, 10.0)
-    assert math.isclose(out, min(10.0, slew * DT), rel_tol=1e-9)
-
-
 def test_nan_and_inf_trip_and_fault_status_trips():
     for bad in (math.nan, math.inf, -math.inf):
         sup = Supervisor(safety(), DT, Valve())
@@ -305,4 +287,395 @@ def test_an_enable_the_valve_refuses_trips_in_the_same_cycle(reason: str, kind: 
         sample.set(0.1, k * 1_000_000, OK, "")
         sup.check(k, k * DT, sample, 0.0)
     assert sup.state == TRIPPED and sup.trip.kind == kind and sup.trip.cycle == 2
+    assert sup.trip.t_s == 2 * DT
     assert valve.safe_calls == 1 and not valve.enabled
+
+
+# -- what each trip records, and what the supervisor does around it -----------------------------
+# Values below are chosen exact in binary (powers of two, quarter steps) where a test compares
+# a computed output with ==, so the reference is arithmetic, not the code's own output.
+
+T_TRIP = 1.25  # a trip time no cycle index maps to: the record must carry the caller's t_s
+
+
+def live_at_two_volts(**over: float) -> tuple[Supervisor, Valve, PositionSample, int, float]:
+    """A running supervisor (no ramp-in) that has just written 2.0 V at cycle k - 1; returns
+    (supervisor, valve, sample, k, position)."""
+    valve = Valve()
+    cfg = {"startup_ramp_s": 0.0, "u_max_v": 10.0, **over}
+    sup = Supervisor(safety(**cfg), DT, valve)
+    sample = PositionSample()
+    k = running(sup, sample)
+    x = sample.position_m + 1e-5
+    sample.set(x, k * 1_000_000, OK, "")
+    assert sup.check(k, k * DT, sample, 2.0) == 2.0
+    return sup, valve, sample, k + 1, x
+
+
+def _fault(sup, sample, k, x):
+    sample.set(x + 1e-5, k * 1_000_000, FAULT, "NE43: 2.1 mA")
+    return sup.check(k, T_TRIP, sample, 3.0), "NE43: 2.1 mA", x + 1e-5
+
+
+def _stale(sup, sample, k, x):
+    sample.set(x + 1e-5, k * 1_000_000, STALE, "poll timed out")
+    return sup.check(k, T_TRIP, sample, 3.0), "no new sample for 1 cycles (poll timed out)", \
+        x + 1e-5
+
+
+def _position_nan(sup, sample, k, x):
+    sample.set(math.nan, k * 1_000_000, OK, "")
+    return sup.check(k, T_TRIP, sample, 3.0), "position is not finite", math.nan
+
+
+def _position_limit(sup, sample, k, x):
+    sample.set(0.3, k * 1_000_000, OK, "")
+    return sup.check(k, T_TRIP, sample, 3.0), "position 0.3000 m outside [0.005, 0.295] m", 0.3
+
+
+def _frozen(sup, sample, k, x):
+    sample.set(x, k * 1_000_000, OK, "")  # the value of the cycle before, a new stamp
+    return sup.check(k, T_TRIP, sample, 3.0), "value unchanged for 1 cycles", x
+
+
+def _velocity(sup, sample, k, x):
+    sample.set(x + 0.01, k * 1_000_000, OK, "")  # 10 mm in 1 ms: 10 m/s
+    return sup.check(k, T_TRIP, sample, 3.0), "velocity 10.0000 m/s beyond 0.5 m/s", x + 0.01
+
+
+def _command_nan(sup, sample, k, x):
+    sample.set(x + 1e-5, k * 1_000_000, OK, "")
+    return sup.check(k, T_TRIP, sample, math.nan), "command is not finite", x + 1e-5
+
+
+TRIPS_FROM_A_SAMPLE = {
+    "sensor_fault": (_fault, 4), "sensor_stale": (_stale, 4), "not_finite": (_position_nan, 3),
+    "position_limit": (_position_limit, 3), "sensor_frozen": (_frozen, 4),
+    "velocity_limit": (_velocity, 3), "command_not_finite": (_command_nan, 3),
+}
+
+
+@pytest.mark.parametrize("cause", list(TRIPS_FROM_A_SAMPLE))
+def test_a_trip_from_a_sample_records_its_cycle_time_values_and_reason(cause: str):
+    trigger, exit_code = TRIPS_FROM_A_SAMPLE[cause]
+    sup, valve, sample, k, x = live_at_two_volts(stale_cycles=1, frozen_cycles=1)
+    out, detail, position = trigger(sup, sample, k, x)
+    assert out == 0.0 and sup.state == TRIPPED and valve.safe_calls == 1 and not valve.enabled
+    record = sup.trip.as_dict()
+    values = record.pop("values")
+    kind = "not_finite" if cause == "command_not_finite" else cause
+    assert record == {"kind": kind, "detail": detail, "cycle": k, "t_s": T_TRIP,
+                      "exit_code": exit_code, "valve_safe_confirmed": True,
+                      "valve_safe_reason": None}
+    assert sorted(values) == ["position_m", "u_cmd_v", "u_last_v"]
+    assert values["u_last_v"] == 2.0  # what the valve had before the trip
+    same = math.isnan if math.isnan(position) else position.__eq__
+    assert same(values["position_m"])
+    assert (math.isnan(values["u_cmd_v"]) if cause == "command_not_finite"
+            else values["u_cmd_v"] == 3.0)
+    assert str(sup.trip) == f"{kind}: {detail} (cycle {k}, t = 1.250 s)"
+
+
+@pytest.mark.parametrize(("call", "reason", "kind", "detail", "exit_code"), [
+    ("valve_failed", "write refused: modbus exception 4", "valve_fault",
+     "write refused: modbus exception 4", 5),
+    ("valve_failed", None, "valve_fault", "write failed", 5),
+    ("valve_failed", ESTOP_REASON, "estop", ESTOP_REASON, 7),
+    ("estop", None, "estop", ESTOP_REASON, 7),
+    ("overrun", "3 consecutive / 3 total overruns", "overrun",
+     "3 consecutive / 3 total overruns", 6),
+])
+def test_a_trip_from_outside_the_check_records_the_last_position_and_output(
+        call: str, reason: str | None, kind: str, detail: str, exit_code: int):
+    sup, valve, sample, k, x = live_at_two_volts()
+    method = getattr(sup, call)
+    method(k, T_TRIP) if call == "estop" else method(k, T_TRIP, reason)
+    assert sup.state == TRIPPED and valve.safe_calls == 1
+    assert sup.trip.as_dict() == {
+        "kind": kind, "detail": detail, "cycle": k, "t_s": T_TRIP,
+        "values": {"position_m": x, "u_cmd_v": 2.0, "u_last_v": 2.0},
+        "exit_code": exit_code, "valve_safe_confirmed": True, "valve_safe_reason": None}
+    sample.set(x, (k + 1) * 1_000_000, OK, "")
+    assert sup.check(k + 1, 0.0, sample, 3.0) == 0.0  # latched
+
+
+def test_a_second_cause_in_the_tripping_cycle_keeps_the_first_and_one_safe_call():
+    sup, valve, sample, k, x = live_at_two_volts()
+    sample.set(math.nan, k * 1_000_000, FAULT, "open loop")  # fault and a non-finite value
+    assert sup.check(k, T_TRIP, sample, math.nan) == 0.0
+    assert sup.trip.kind == "sensor_fault" and valve.safe_calls == 1
+    sup.overrun(k, T_TRIP, "late")
+    assert sup.trip.kind == "sensor_fault" and valve.safe_calls == 1
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e300, -1e300])
+def test_a_position_that_is_not_finite_trips_whatever_the_command(bad: float):
+    """The sentinel ``not -1e300 < x < 1e300`` (docstring): NaN, both infinities and anything
+    from 1e300 on count as not finite; the cycle's command is finite, so only the position
+    check can catch it."""
+    sup, valve, sample, k, _ = live_at_two_volts()
+    sample.set(bad, k * 1_000_000, OK, "")
+    assert sup.check(k, 0.0, sample, 1.0) == 0.0
+    assert sup.trip.kind == "not_finite" and sup.trip.detail == "position is not finite"
+    assert valve.safe_calls == 1
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, 1e300, -1e300])
+def test_a_command_that_is_not_finite_trips(bad: float):
+    sup, valve, sample, k, x = live_at_two_volts()
+    sample.set(x + 1e-5, k * 1_000_000, OK, "")
+    assert sup.check(k, 0.0, sample, bad) == 0.0
+    assert sup.trip.kind == "not_finite" and sup.trip.detail == "command is not finite"
+
+
+@settings(max_examples=60, deadline=None)
+@given(limit=st.floats(0.01, 0.1), margin=st.floats(1e-6, 0.01))
+def test_lower_position_limit_trips_at_its_bound_and_not_before(limit: float, margin: float):
+    valve = Valve()
+    sup = Supervisor(safety(position_min_m=limit, velocity_max_mps=0.0), DT, valve)
+    sample = PositionSample()
+    k = running(sup, sample, position=limit + 0.04)
+    sample.set(limit, k * 1_000_000, OK, "")  # on the bound: allowed
+    sup.check(k, k * DT, sample, -1.0)
+    assert sup.state == RUNNING
+    sample.set(limit - margin, (k + 1) * 1_000_000, OK, "")
+    assert sup.check(k + 1, (k + 1) * DT, sample, -1.0) == 0.0
+    assert sup.state == TRIPPED and sup.trip.kind == "position_limit"
+    assert valve.safe_calls == 1 and not valve.enabled
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_a_speed_exactly_at_the_limit_is_allowed_either_way(direction: float):
+    """2^-10 m in exactly 1 ms is 0.9765625 m/s, exact in binary: on the bound, not beyond;
+    anything faster by the smallest step trips."""
+    vmax = 0.9765625
+    sup = Supervisor(safety(velocity_max_mps=vmax), DT, Valve())
+    sample = PositionSample()
+    k = running(sup, sample, position=0.125)
+    x, stamp = 0.125, k * 1_000_000
+    for i in range(3):
+        sample.set(x, stamp + i * 1_000_000, OK, "")
+        sup.check(k + i, 0.0, sample, 0.0)
+        assert sup.state == RUNNING, i
+        x += direction * 2.0 ** -10
+    sample.set(x + direction * 2.0 ** -20, stamp + 3 * 1_000_000, OK, "")
+    sup.check(k + 3, 0.0, sample, 0.0)
+    assert sup.state == TRIPPED and sup.trip.kind == "velocity_limit"
+
+
+def test_a_sample_one_nanosecond_after_the_last_is_timed_by_its_stamp():
+    """1e-12 m in 1 ns is 1 mm/s: slow, though the stamps are as close as they can be."""
+    sup = Supervisor(safety(velocity_max_mps=0.5), DT, Valve())
+    sample = PositionSample()
+    k = running(sup, sample)
+    sample.set(sample.position_m + 1e-12, sample.stamp_ns + 1, OK, "")
+    sup.check(k, 0.0, sample, 0.0)
+    assert sup.state == RUNNING
+
+
+@settings(max_examples=100, deadline=None)
+@given(u=st.floats(-1e6, 1e6), u_max=st.floats(0.1, 10.0))
+def test_command_is_clamped_to_its_bound_on_both_sides(u: float, u_max: float):
+    sup = Supervisor(safety(u_max_v=u_max, startup_ramp_s=0.0), DT, Valve())
+    sample = PositionSample()
+    k = running(sup, sample)
+    assert sup.check(k, 0.0, sample, u) == min(u_max, max(-u_max, u))
+
+
+@given(slew=st.floats(1.0, 1000.0))
+def test_slew_limit_holds_down_as_well_as_up(slew: float):
+    sup = Supervisor(safety(slew_v_per_s=slew, startup_ramp_s=0.0, u_max_v=10.0), DT, Valve())
+    sample = PositionSample()
+    k = running(sup, sample)
+    step = slew * DT
+    expected, outs = [], []
+    u = 0.0
+    for i, cmd in enumerate([10.0, 10.0, -10.0, -10.0, -10.0]):
+        u = max(-10.0, min(10.0, cmd, u + step), u - step)  # the slew, then the clamp
+        expected.append(u)
+        outs.append(sup.check(k + i, 0.0, sample, cmd))
+        sample.set(sample.position_m + 1e-6, sample.stamp_ns + 1_000_000, OK, "")
+    assert outs == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    assert outs[3] < outs[2] < outs[1]  # it came down, by the slew and not at once
+
+
+def test_startup_ramp_takes_its_length_and_then_holds_the_command():
+    """startup_ramp_s = 4 ms at 1 kHz: the command comes in as 1/4, 2/4, 3/4, 4/4, then stays;
+    the valve gets 0 V before it is enabled, whatever the law asks."""
+    valve = Valve()
+    sup = Supervisor(safety(startup_ramp_s=0.004, startup_healthy_cycles=3), DT, valve)
+    sample = PositionSample()
+    outs = []
+    for k in range(10):
+        sample.set(0.1 + 1e-6 * k, k * 1_000_000, OK, "")
+        outs.append(sup.check(k, k * DT, sample, 2.0))
+    assert sup.enable_cycle == 2
+    assert outs == [0.0, 0.0, 0.0, 0.5, 1.0, 1.5, 2.0, 2.0, 2.0, 2.0]
+
+
+def test_no_enable_cycle_is_named_before_the_supervisor_enables():
+    """The loop compares ``enable_cycle`` with its cycle index: before the enable it must
+    match none (an early match re-zeroes the reference and resets the law)."""
+    sup = Supervisor(safety(), DT, Valve())
+    sample = PositionSample()
+    for k in range(5):
+        assert sup.enable_cycle < 0
+        sample.set(0.1, k * 1_000_000, OK, "")
+        sup.check(k, 0.0, sample, 0.0)
+    assert sup.enable_cycle < 0 and sup.state == STARTING
+
+
+@pytest.mark.parametrize(("stop_ramp_s", "outs"), [(0.004, [1.5, 1.0, 0.5, 0.0]),
+                                                   (0.0, [0.0])])
+def test_operator_stop_ramp_has_its_length(stop_ramp_s: float, outs: list[float]):
+    """stop_ramp_s = 4 ms from 2 V: 1.5, 1.0, 0.5, then 0 V and the valve safe in the 4th
+    cycle; no ramp at all (0 s): safe in the first."""
+    sup, valve, sample, k, x = live_at_two_volts(stop_ramp_s=stop_ramp_s)
+    sup.request_stop()
+    got = []
+    while sup.state == STOPPING and len(got) < 10:
+        sample.set(x + 1e-6 * len(got), (k + len(got)) * 1_000_000, OK, "")
+        got.append(sup.check(k + len(got), 0.0, sample, 2.0))
+        assert valve.log[-1] == ("safe" if sup.state == DONE else "enable")
+    assert got == outs and sup.state == DONE and valve.safe_calls == 1
+    assert sup.cycles_left == 0  # the loop ends here: no tail after a stop
+
+
+def test_a_stop_before_the_enable_ends_the_run_and_never_enables():
+    valve = Valve()
+    sup = Supervisor(safety(startup_healthy_cycles=2), DT, valve)
+    sample = PositionSample()
+    sample.set(0.1, 0, OK, "")
+    sup.check(0, 0.0, sample, 1.0)
+    sup.request_stop()
+    assert sup.state == DONE and sup.cycles_left == 0
+    for k in range(1, 5):
+        sample.set(0.1 + 1e-6 * k, k * 1_000_000, OK, "")
+        assert sup.check(k, 0.0, sample, 1.0) == 0.0
+    assert valve.log == [] and sup.state == DONE
+
+
+def test_a_stop_after_a_trip_leaves_the_trip_standing():
+    sup, valve, sample, k, x = live_at_two_volts()
+    sup.overrun(k, T_TRIP, "late")
+    sup.request_stop()
+    sup.stop_now(k, T_TRIP)
+    assert sup.state == TRIPPED and sup.trip.kind == "overrun" and valve.safe_calls == 1
+
+
+def test_a_second_stop_makes_the_valve_safe_at_once():
+    sup, valve, sample, k, x = live_at_two_volts()
+    sup.request_stop()
+    sup.stop_now(k, 0.0)
+    assert sup.state == DONE and sup.cycles_left == 0
+    assert valve.log[-1] == "safe" and valve.safe_calls == 1
+    sample.set(x, k * 1_000_000, OK, "")
+    assert sup.check(k, 0.0, sample, 2.0) == 0.0
+    dry = Supervisor(safety(), DT, valve, hold_valve=True)
+    dry.stop_now(0, 0.0)
+    assert dry.state == DONE and valve.safe_calls == 1  # a dry run never touches the valve
+
+
+@pytest.mark.parametrize("tail_s", [0.003, 0.0])
+def test_after_a_trip_the_recording_runs_its_tail_then_ends(tail_s: float):
+    """The loop runs while ``cycles_left != 0``: after a trip that is exactly tail_s / dt more
+    cycles, each returning 0 V; once 0 it stays 0 (a further cycle must not restart the run)."""
+    sup, valve, sample, k, x = live_at_two_volts(tail_s=tail_s)
+    sup.overrun(k, 0.0, "late")
+    left = [sup.cycles_left]
+    while sup.cycles_left != 0 and len(left) < 10:
+        assert sup.check(k + len(left), 0.0, sample, 2.0) == 0.0
+        left.append(sup.cycles_left)
+    assert left == list(range(round(tail_s / DT), -1, -1))
+    sup.check(k + 10, 0.0, sample, 2.0)
+    assert sup.cycles_left == 0
+
+
+def test_a_sensor_stale_from_the_first_cycle_trips_after_exactly_n():
+    sup = Supervisor(safety(stale_cycles=3), DT, Valve())
+    sample = PositionSample()
+    for k in range(2):
+        sample.set(0.1 + 1e-6 * k, 0, STALE, "no sample yet")
+        sup.check(k, 0.0, sample, 0.0)
+        assert sup.state == STARTING, k
+    sample.set(0.1 + 2e-6, 0, STALE, "no sample yet")
+    sup.check(2, 0.0, sample, 0.0)
+    assert sup.trip.kind == "sensor_stale" and sup.trip.cycle == 2
+    assert sup.trip.detail == "no new sample for 3 cycles (no sample yet)"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, 1e300, -1e300])
+def test_a_dry_run_goes_on_past_a_non_finite_position_without_a_false_speed(bad: float):
+    """The last finite position is kept, so the value after the bad one is no jump, and the
+    command that would have been written is still computed."""
+    sup = Supervisor(safety(startup_ramp_s=0.0), DT, Valve(), hold_valve=True)
+    sample = PositionSample()
+    k = running(sup, sample)
+    x = sample.position_m
+    sample.set(bad, k * 1_000_000, OK, "")
+    assert sup.check(k, 0.0, sample, 2.0) == 2.0
+    for i in range(1, 4):
+        sample.set(x + 1e-6 * i, (k + i) * 1_000_000, OK, "")
+        assert sup.check(k + i, 0.0, sample, 2.0) == 2.0
+    assert list(sup.would_trip) == ["not_finite"] and sup.would_trip_count["not_finite"] == 1
+
+
+def test_a_dry_run_that_starts_on_nan_positions_notes_no_speed():
+    sup = Supervisor(safety(startup_ramp_s=0.0, startup_healthy_cycles=3), DT, Valve(),
+                     hold_valve=True)
+    sample = PositionSample()
+    for k in range(8):
+        sample.set(math.nan if k < 4 else 0.1 + 1e-6 * k, k * 1_000_000, OK, "")
+        sup.check(k, 0.0, sample, 1.0)
+    assert list(sup.would_trip) == ["not_finite"] and sup.would_trip_count["not_finite"] == 4
+
+
+def test_a_dry_run_puts_a_non_finite_command_into_neither_the_ramp_nor_the_slew():
+    sup = Supervisor(safety(startup_ramp_s=0.0), DT, Valve(), hold_valve=True)
+    sample = PositionSample()
+    k = running(sup, sample)
+    outs = []
+    for i, u in enumerate([2.0, math.nan, 2.0]):
+        sample.set(sample.position_m + 1e-6, (k + i) * 1_000_000, OK, "")
+        outs.append(sup.check(k + i, 0.0, sample, u))
+    assert outs == [2.0, 0.0, 2.0]
+    assert list(sup.would_trip) == ["not_finite"]
+
+
+def test_a_dry_run_notes_the_first_time_of_each_limit_and_keeps_computing():
+    sup = Supervisor(safety(position_max_m=0.05, startup_ramp_s=0.0, startup_healthy_cycles=2),
+                     DT, Valve(), hold_valve=True)
+    sample = PositionSample()
+    outs = []
+    for k in range(6):
+        sample.set(0.1 + 1e-6 * k, k * 1_000_000, OK, "")
+        outs.append(sup.check(k, k * 0.5, sample, 1.5))
+    assert outs == [0.0, 0.0, 1.5, 1.5, 1.5, 1.5]  # over the limit, the would-be command
+    first = sup.would_trip["position_limit"]
+    assert sup.trip is first and sup.state == RUNNING
+    assert (first.cycle, first.t_s, first.values) == (
+        0, 0.0, {"position_m": 0.1, "u_cmd_v": 1.5, "u_last_v": 0.0})
+    assert first.detail == "position 0.1000 m outside [0.005, 0.05] m"
+    assert first.valve_safe_confirmed is None
+
+
+class _BareValve:
+    """A valve that has neither ``safe_reason`` nor ``fault``, and whose safe() is refused."""
+
+    def enable(self) -> None:
+        pass
+
+    def safe(self) -> bool:
+        return False
+
+
+def test_an_unconfirmed_safe_says_why_from_what_the_driver_offers():
+    bare = Supervisor(safety(), DT, _BareValve())
+    assert bare.make_valve_safe() is False
+    assert bare.valve_unsafe_reason == "safe() not confirmed"
+    faulted = RefusingValve()
+    faulted.refuse_safe, faulted.fault = True, "link down"
+    sup = Supervisor(safety(), DT, faulted)
+    faulted.safe = lambda: False  # refused without a safe_reason: the fault is the reason
+    sup.overrun(0, 0.0, "late")
+    assert sup.trip.valve_safe_confirmed is False and sup.trip.valve_safe_reason == "link down"
