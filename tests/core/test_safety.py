@@ -369,8 +369,8 @@ def test_a_trip_from_a_sample_records_its_cycle_time_values_and_reason(cause: st
                       "valve_safe_reason": None}
     assert sorted(values) == ["position_m", "u_cmd_v", "u_last_v"]
     assert values["u_last_v"] == 2.0  # what the valve had before the trip
-    same = math.isnan if math.isnan(position) else position.__eq__
-    assert same(values["position_m"])
+    assert (math.isnan(values["position_m"]) if math.isnan(position)
+            else values["position_m"] == position)
     assert (math.isnan(values["u_cmd_v"]) if cause == "command_not_finite"
             else values["u_cmd_v"] == 3.0)
     assert str(sup.trip) == f"{kind}: {detail} (cycle {k}, t = 1.250 s)"
@@ -653,8 +653,8 @@ def test_a_dry_run_notes_the_first_time_of_each_limit_and_keeps_computing():
     assert outs == [0.0, 0.0, 1.5, 1.5, 1.5, 1.5]  # over the limit, the would-be command
     first = sup.would_trip["position_limit"]
     assert sup.trip is first and sup.state == RUNNING
-    assert (first.cycle, first.t_s, first.values) == (
-        0, 0.0, {"position_m": 0.1, "u_cmd_v": 1.5, "u_last_v": 0.0})
+    assert (first.kind, first.cycle, first.t_s, first.values) == (
+        "position_limit", 0, 0.0, {"position_m": 0.1, "u_cmd_v": 1.5, "u_last_v": 0.0})
     assert first.detail == "position 0.1000 m outside [0.005, 0.05] m"
     assert first.valve_safe_confirmed is None
 
