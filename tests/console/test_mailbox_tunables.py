@@ -154,7 +154,7 @@ def test_sta_gain_change_keeps_the_integrator():
     u = law.step(0.1, 0.05)
     # Eq. 38 with the new k1 and the kept v (then v integrates with the new k2)
     assert u == pytest.approx(v - 2.0 * math.sqrt(0.05) * -1.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"STA gains must be finite and >= 0, got k1=nan"):
         law.set_gains(k1=math.nan)
 
 
@@ -288,3 +288,215 @@ def test_a_live_command_limit_reaches_the_laws_anti_windup():
     for _ in range(50):
         assert abs(law.step(0.1, 0.099)) <= 5.0
     assert law.sta.v == 7.0
+
+
+# -- each refusal of check_changes, by its message ----------------------------------------------
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ([1.0], r"^expected a JSON object \{\"name\": value, \.\.\.\}$"),
+    ({}, r"^no values given$"),
+    ({f"k{i}": 1.0 for i in range(33)}, r"^at most 32 values per change$"),
+    ({"bogus": 1.0}, r"^unknown parameter 'bogus' \(tunable: controller\.sta\.k1, "),
+    ({"controller.sta.k1": True}, r"^controller\.sta\.k1: expected a number, got bool True$"),
+    ({"controller.sta.k1": "4.7"}, r"^controller\.sta\.k1: expected a number, got str '4\.7'$"),
+    ({"controller.sta.k1": 10 ** 400}, r"^controller\.sta\.k1: 1000000000000000000\d\.\.\. is "
+                                       r"too large$"),
+    ({"controller.sta.k1": math.inf}, r"^controller\.sta\.k1: inf is not a finite number$"),
+    ({"controller.sta.k1": -0.5}, r"^controller\.sta\.k1: -0\.5 out of range: must be >= 0\.0 "
+                                  r"V/m\^0\.5$"),
+    ({"controller.sta.k1": 100.5}, r"^controller\.sta\.k1: 100\.5 out of range: must be <= "
+                                   r"100\.0 V/m\^0\.5$"),
+    ({"controller.do.b0": 1e-5}, r"^controller\.do\.b0: 1e-05 out of range: must be > 1e-05 "
+                                 r"m/s/V$"),
+    ({"safety.u_max_v": 0.0}, r"^safety\.u_max_v: 0\.0 out of range: must be > 0\.0 V$"),
+    ({"safety.u_max_v": 10.5}, r"^safety\.u_max_v: 10\.5 out of range: must be <= 10\.0 V "
+                               r"\(limits may only be tightened while live\)$"),
+    ({"safety.position_min_m": 0.004}, r"^safety\.position_min_m: 0\.004 out of range: must be "
+                                       r">= 0\.005 m \(limits may only be tightened while "
+                                       r"live\)$"),
+    ({"safety.position_min_m": 0.3}, r"^safety\.position_min_m \(0\.3\) must stay below "
+                                     r"safety\.position_max_m \(0\.295\)$"),
+    ({"safety.position_max_m": 0.05}, r"^position limits \[0\.005, 0\.05\] m would not contain "
+                                      r"the load \(at 0\.1000 m\): that would trip at once$"),
+    ({"safety.position_min_m": 0.1}, r"^position limits \[0\.1, 0\.295\] m would not contain "),
+])
+def test_check_changes_refuses_with_a_message_naming_the_key_and_the_bound(changes, message):
+    ts, live = _tunables()
+    with pytest.raises(ChangeError, match=message):
+        check_changes(changes, ts, live, position_m=0.1)
+
+
+@pytest.mark.parametrize(("name", "old", "new", "way"), [
+    ("safety.u_max_v", 5.0, 6.0, "raised"), ("safety.position_max_m", 0.2, 0.25, "raised"),
+    ("safety.position_min_m", 0.05, 0.04, "lowered")])
+def test_a_live_limit_may_only_tighten_from_its_current_value(name, old, new, way):
+    ts, live = _tunables()
+    live[name] = old
+    with pytest.raises(ChangeError, match=rf"^{name}: {new!r} would loosen the limit "
+                                          rf"\({old!r} \w+\); limits may only be tightened "
+                                          rf"while live, not {way}$"):
+        check_changes({name: new}, ts, live, position_m=0.1)
+    tighter = old - 0.5 * abs(new - old) if way == "raised" else old + 0.5 * abs(new - old)
+    assert check_changes({name: tighter}, ts, live, position_m=0.1) == {name: tighter}
+    assert check_changes({name: old}, ts, live, position_m=0.1) == {name: old}  # no change
+
+
+def test_check_changes_passes_values_on_their_bounds_and_within():
+    ts, live = _tunables()
+    assert check_changes({"controller.sta.k1": 0, "controller.sta.k2": 100.0}, ts, live) == {
+        "controller.sta.k1": 0.0, "controller.sta.k2": 100.0}
+    assert check_changes({"safety.position_min_m": 0.005, "safety.position_max_m": 0.2}, ts,
+                         live, position_m=0.1) == {"safety.position_min_m": 0.005,
+                                                   "safety.position_max_m": 0.2}
+    assert check_changes({f"controller.sta.k{1 + i % 2}": 1.0 for i in range(2)}, ts, live,
+                         max_entries=2)
+    # The load's position is checked only when a position limit changes, and only if finite.
+    assert check_changes({"controller.sta.k1": 1.0}, ts, live, position_m=0.299)
+    assert check_changes({"safety.position_max_m": 0.05}, ts, live, position_m=math.nan)
+    assert check_changes({"safety.position_max_m": 0.05}, ts, live, position_m=None)
+    # a lone limit with no live counterpart: nothing to compare it with
+    assert check_changes({"safety.position_max_m": 0.05}, ts, {}, position_m=0.1)
+
+
+# -- which parameters a run offers, with their ranges --------------------------------------------
+
+def _declared(*sets: str, **safety: float) -> dict[str, object]:
+    cfg = load_config(None, list(sets))
+    cfg["safety"].update(safety)
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    return {t.name: t for t in declared(cfg, resolved)}
+
+
+@pytest.mark.parametrize(("kind", "gains"), [
+    ("sta", ["controller.sta.k1", "controller.sta.k2"]),
+    ("sta_do", ["controller.sta.k1", "controller.sta.k2", "controller.do.b0",
+                "controller.do.w_q_rad_s", "controller.differentiator.L"]),
+    ("ntsm", ["controller.ntsm.k3", "controller.ntsm.k4", "controller.ntsm.beta1",
+              "controller.differentiator.L"]),
+    ("pid", ["controller.pid.kp", "controller.pid.ki", "controller.pid.kd",
+             "controller.pid.tf_s"]),
+])
+def test_each_law_offers_its_own_gains_in_order(kind, gains):
+    ts = _declared(f'controller.kind="{kind}"')
+    assert [n for n in ts if n.startswith("controller.")] == gains
+
+
+def test_the_differentiator_bound_is_offered_only_when_it_sets_lambda_and_alpha():
+    assert "controller.differentiator.L" not in _declared(
+        'controller.kind="sta_do"', "controller.differentiator.lambda=3.0",
+        "controller.differentiator.alpha=1.1")
+
+
+@pytest.mark.parametrize(("sets", "refs"), [
+    (['reference.kind="step"'], {"reference.amplitude_m": (-0.3, 0.3),
+                                 "reference.offset_m": (-0.3, 0.3)}),
+    (['reference.kind="sine"', "reference.period_s=2.0"], {
+        "reference.amplitude_m": (-0.3, 0.3), "reference.offset_m": (-0.3, 0.3),
+        "reference.frequency_hz": (1e-3, 50.0)}),
+    (['reference.kind="ramp"'], {"reference.amplitude_m": (0.0, 0.3),
+                                 "reference.offset_m": (-0.3, 0.3),
+                                 "reference.rate_mps": (-1.0, 1.0)}),
+])
+def test_each_reference_offers_its_own_shape_with_ranges_in_the_stroke(sets, refs):
+    ts = _declared(*sets)
+    got = {n: (t.min, t.max) for n, t in ts.items() if n.startswith("reference.")}
+    assert got == refs
+    assert ts["reference.offset_m"].unit == "m"
+
+
+def test_the_safety_limits_are_offered_to_tighten_from_the_run_s_own():
+    ts = _declared(u_max_v=8.0, position_min_m=0.01, position_max_m=0.25, velocity_max_mps=0.4)
+    rows = {n: (t.min, t.max, t.tighten, t.min_exclusive, t.unit)
+            for n, t in ts.items() if n.startswith("safety.")}
+    assert rows == {"safety.u_max_v": (0.0, 8.0, "down", True, "V"),
+                    "safety.position_min_m": (0.01, 0.3, "up", False, "m"),
+                    "safety.position_max_m": (0.0, 0.25, "down", False, "m"),
+                    "safety.velocity_max_mps": (0.0, 0.4, "down", True, "m/s")}
+    assert "safety.velocity_max_mps" not in _declared(velocity_max_mps=0.0)  # off stays off
+
+
+def test_a_tunable_describes_itself_for_the_page():
+    t = _declared()["controller.sta.k1"]
+    assert t.describe(4.7) == {"name": "controller.sta.k1", "unit": "V/m^0.5", "min": 0.0,
+                               "max": 100.0, "doc": "STA proportional gain (Eq. 38)",
+                               "tighten": "", "min_exclusive": False, "type": "float",
+                               "value": 4.7}
+
+
+# -- the setters reach the live objects ---------------------------------------------------------
+
+def test_live_position_and_speed_limits_reach_the_supervisor_and_trip_there():
+    """Through the bindings onto a real Supervisor: a tightened limit is what the next
+    check judges by."""
+    from ehss_rt.console.tunables import bind
+    from ehss_rt.core.safety import Supervisor
+    from ehss_rt.drivers.base import OK, PositionSample
+
+    class Valve:
+        def enable(self) -> None: ...
+
+        def safe(self) -> None: ...
+
+    ts = _declared()
+    cfg = load_config(None)
+    sup = Supervisor(cfg["safety"], 1e-3, Valve())
+    names = ["safety.position_min_m", "safety.position_max_m", "safety.velocity_max_mps",
+             "safety.u_max_v"]
+    b = {x.name: x for x in bind([ts[n] for n in names], None, None, sup, None)}
+    for name, new in [("safety.position_min_m", 0.02), ("safety.position_max_m", 0.2),
+                      ("safety.velocity_max_mps", 0.25), ("safety.u_max_v", 4.0)]:
+        b[name].set(new, 0.0)
+        assert b[name].get() == new, name
+    assert (sup.pos_min, sup.pos_max, sup.vel_max, sup.u_max) == (0.02, 0.2, 0.25, 4.0)
+    sample = PositionSample()
+    k = 0
+    while sup.state == STARTING:
+        sample.set(0.1, k * 1_000_000, OK, "")
+        sup.check(k, 0.0, sample, 0.0)
+        k += 1
+    sample.set(0.21, k * 1_000_000, OK, "")  # inside the old 0.295, beyond the new 0.2
+    sup.check(k, 0.0, sample, 0.0)
+    assert sup.state == TRIPPED and sup.trip.kind == "position_limit"
+
+
+def test_a_live_command_limit_never_raises_a_laws_tighter_own_limit():
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import _tighten_command_limit
+
+    law = StaDo(4.7, 0.01, 1e-3, u_max_v=3.0, b0=0.0078)
+    sup = SimpleNamespace(u_max=10.0)
+    _tighten_command_limit(law, sup, 5.0)
+    assert (sup.u_max, law.sta.u_max_v) == (5.0, 3.0)
+    _tighten_command_limit(law, sup, 2.0)
+    assert (sup.u_max, law.sta.u_max_v) == (2.0, 2.0)
+
+
+def test_a_frequency_change_before_the_sine_starts_moves_no_start():
+    from ehss_rt.console.tunables import _sine_frequency
+
+    ref = Sine(0.01, 2.0, 0.0, 0.5)  # starts at 0.5 s
+    _sine_frequency(ref, 0.5, 2.0)  # at its start: nothing has turned yet
+    assert ref.start_s == 0.5 and ref.omega == pytest.approx(4 * math.pi)
+
+
+def test_the_live_gain_setters_are_bumpless_through_their_bindings():
+    """set_gains / set_bound reached through the console's bindings on real laws: the law's
+    state is kept and the new gain is what the next step uses."""
+    from ehss_rt.console.tunables import bind
+    from ehss_rt.control import make_controller
+
+    cfg = load_config(None, ['controller.kind="sta_do"'])
+    resolved = {**cfg["controller"], "do": {**cfg["controller"]["do"], "b0": 0.0078}}
+    law = make_controller(resolved, 1e-3, 10.0)
+    b = {x.name: x for x in bind(declared(cfg, resolved), law, None, None, None)}
+    for i in range(200):
+        law.step(0.1, 0.05 + 1e-5 * i)
+    v, z = law.sta.v, law.diff.z
+    b["controller.sta.k1"].set(2.0, 0.0)
+    b["controller.sta.k2"].set(0.02, 0.0)
+    b["controller.differentiator.L"].set(4.0, 0.0)
+    assert (law.sta.k1, law.sta.k2, law.sta.v) == (2.0, 0.02, v)
+    assert (law.diff.L, law.diff.z, law.diff.lam) == (4.0, z, 3.0)  # lambda = 1.5 sqrt(L)
+    with pytest.raises(ValueError, match=r"k1=-1\.0"):
+        b["controller.sta.k1"].set(-1.0, 0.0)  # the law is its own last judge
