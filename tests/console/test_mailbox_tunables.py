@@ -428,9 +428,10 @@ def test_a_tunable_describes_itself_for_the_page():
 def test_live_position_and_speed_limits_reach_the_supervisor_and_trip_there():
     """Through the bindings onto a real Supervisor: a tightened limit is what the next
     check judges by."""
+    from ehss_rt.drivers.base import OK, PositionSample
+
     from ehss_rt.console.tunables import bind
     from ehss_rt.core.safety import Supervisor
-    from ehss_rt.drivers.base import OK, PositionSample
 
     class Valve:
         def enable(self) -> None: ...
