@@ -111,3 +111,17 @@ def test_a_stamp_is_never_after_the_sighting_nor_before_the_earliest_bound(gaps,
         stamp = c.stamp(seen, periods, wrap, earliest)
         assert stamp <= seen
         assert stamp >= min(earliest, seen)
+
+
+def test_an_earliest_bound_after_the_sighting_is_clamped_to_it():
+    """A value cannot be taken after it was seen: the bound becomes the sighting, so the
+    value is dated when seen (not followed from the previous stamp)."""
+    c = clock_at()
+    seen = L + P + 640
+    assert c.stamp(seen, 1, 0, seen + 100) == seen
+
+
+def test_a_wrap_is_counted_from_the_periods_the_counter_does_not_show():
+    # Counter says 200 periods, 456 P have passed: one turn (456 = 256 + 200), on time.
+    c = clock_at()
+    assert c.stamp(L + 456 * P, 200, 256) == L + 456 * P
