@@ -220,7 +220,7 @@ def test_modbus_reads_every_register_and_writes_nothing(tmp_path: Path) -> None:
 
 
 def test_modbus_refusing_peer_and_closed_port_fail(tmp_path: Path) -> None:
-    with RefusingCoupler(position_code=13824, refuse_after_s=0.0) as coupler:
+    with RefusingCoupler(position_code=13824, refuse=True) as coupler:
         out = doctor(rig_modbus(coupler.endpoint), Host(tree(tmp_path, {})), probe=False)
     rows = [c for c in out["checks"] if c["what"].startswith("Modbus")]
     assert rows and all(c["verdict"] == FAIL for c in rows)

@@ -2,11 +2,14 @@
 Application Protocol specification (v1.1b3) and the Modbus TCP implementation guide, with
 raw sockets, sharing nothing with the project's driver or server.
 
-Until ``refuse_after_s`` after its first request it answers as a plain coupler: input
-register 0 holds a constant position code, input register 1 mirrors holding register 0 (the
-valve's monitor follows the reference), discrete inputs read 0 (no valve fault), and every
-write is stored and echoed. From then on every request is answered with exception 4 (server
-device failure): the module refuses the reference, the centring and the disable alike.
+Until it is told to refuse it answers as a plain coupler: input register 0 holds a constant
+position code, input register 1 mirrors holding register 0 (the valve's monitor follows the
+reference), discrete inputs read 0 (no valve fault), and every write is stored and echoed.
+From then on every request is answered with exception 4 (server device failure): the module
+refuses the reference, the centring and the disable alike. It is told by an event, never by
+the wall clock (a loaded machine must not move the moment): ``refuse = True`` (set by the
+test, or at construction), or ``refuse_after_enable = N``, N requests after the first write
+that switched coil 0 (the valve's enable) on.
 """
 
 from __future__ import annotations
@@ -20,10 +23,13 @@ EXC_DEVICE_FAILURE = 4
 
 
 class RefusingCoupler:
-    def __init__(self, position_code: int, refuse_after_s: float = float("inf"),
+    def __init__(self, position_code: int, refuse: bool = False,
+                 refuse_after_enable: int | None = None,
                  empty_bit_replies: bool = False) -> None:
         self.position_code = position_code
-        self.refuse_after_s = refuse_after_s
+        self.refuse = refuse
+        self.refuse_after_enable = refuse_after_enable
+        self._since_enable = -1  # requests answered since the enable coil went on
         # A well-formed reply with no data (byte count 0) to every bit read: the short reply
         # that once raised IndexError out of the valve driver.
         self.empty_bit_replies = empty_bit_replies
@@ -51,8 +57,10 @@ class RefusingCoupler:
         self._sock.close()
 
     def refusing(self) -> bool:
-        return bool(self.first_request) and (
-            time.monotonic() - self.first_request >= self.refuse_after_s)
+        if not self.refuse and self._since_enable >= 0 and self.refuse_after_enable is not None:
+            self._since_enable += 1
+            self.refuse = self._since_enable > self.refuse_after_enable
+        return self.refuse
 
     def _accept(self) -> None:
         while not self._stop:
@@ -110,6 +118,8 @@ class RefusingCoupler:
             return bytes([fc, 2 * qty]) + struct.pack(f">{qty}H", *regs)
         if fc == 5:  # qty is the value: 0xFF00 on, 0x0000 off
             self.coils[address] = qty == 0xFF00
+            if address == 0 and qty == 0xFF00 and self._since_enable < 0:
+                self._since_enable = 0
             self.writes.append((time.monotonic(), fc, address, qty, True))
             return pdu[:5]
         if fc == 6:

@@ -253,7 +253,7 @@ def _coupler_cfg(coupler: RefusingCoupler, *sets: str) -> dict[str, Any]:
 
 
 def test_a_module_that_refuses_the_centring_and_the_disable_is_reported_not_safe() -> None:
-    with RefusingCoupler(REST_CODE, refuse_after_s=0.3) as coupler:
+    with RefusingCoupler(REST_CODE) as coupler:
         valve = _valve(_coupler_cfg(coupler))
         with valve:
             valve.enable()
@@ -261,7 +261,7 @@ def test_a_module_that_refuses_the_centring_and_the_disable_is_reported_not_safe
             assert valve.safe() is True and valve.safe_confirmed  # the module still answers
             valve.enable()
             assert valve.write(2.0)
-            time.sleep(0.4)
+            coupler.refuse = True
             assert valve.write(2.0) is False
             assert valve.safe() is False
             assert valve.safe_confirmed is False
@@ -279,12 +279,12 @@ def test_a_module_that_refuses_the_centring_and_the_disable_is_reported_not_safe
 def test_a_refusal_after_a_confirmed_safe_does_not_unconfirm_it() -> None:
     # Centred and disabled, confirmed; then the link fails: nothing live was sent since, so
     # the valve is still as confirmed (a trip's safe() followed by the end-of-run one).
-    with RefusingCoupler(REST_CODE, refuse_after_s=0.3) as coupler:
+    with RefusingCoupler(REST_CODE) as coupler:
         valve = _valve(_coupler_cfg(coupler))
         with valve:
             valve.enable()
             assert valve.write(1.0) and valve.safe() is True
-            time.sleep(0.4)
+            coupler.refuse = True
             assert valve.write(1.0) is False  # refused, but it would only have sent centre
             assert valve.safe() is True
             valve.enable()  # the latched fault refuses it: nothing is asked of the module
@@ -315,7 +315,9 @@ def test_a_run_whose_valve_refuses_safe_exits_8_and_says_so_everywhere(capfd,
     from ehss_rt import cli
     from ehss_rt.core.recorder import read_recording
 
-    with RefusingCoupler(REST_CODE, refuse_after_s=1.0) as coupler:
+    # Live for 100 requests after the enable (about 0.25 s at 200 Hz, two requests a cycle),
+    # then every request refused: the trip's safe() and the end's are both refused.
+    with RefusingCoupler(REST_CODE, refuse_after_enable=100) as coupler:
         rec = tmp_path / "r.ehrec"
         rc = cli.main(["run", str(PlantServer("tcp", Path(".")).config), "--json",
                        "--no-plot", "--duration", "3", "--record", str(rec),
