@@ -546,26 +546,57 @@ class Console:
 
     def app(self) -> web.Application:
         app = web.Application(client_max_size=MAX_BODY_BYTES, middlewares=[self.guard])
-        r = app.router
-        r.add_get("/", self.index)
-        r.add_get("/favicon.ico", lambda request: web.Response(status=204))
-        r.add_static("/static/", STATIC, show_index=False)
-        r.add_get("/api/status", self.status)
-        r.add_get("/api/params", self.get_params)
-        r.add_post("/api/params", self.post_params)
-        r.add_post("/api/stop", self.post_stop)
-        r.add_post("/api/operator/release", self.release)
-        r.add_get("/api/events", self.events)
-        r.add_get("/api/capture", self.get_capture)
-        r.add_post("/api/capture", self.post_capture)
-        r.add_post("/api/capture/force", self.capture_force)
-        r.add_post("/api/capture/stop", self.capture_stop)
-        r.add_get("/api/sets/live", self.get_live_set)
-        r.add_post("/api/sets/save", self.save_set)
-        r.add_post("/api/sets/load", self.load_set)
-        r.add_post("/api/sets/diff", self.diff_sets)
-        r.add_get("/api/ws", self.websocket)
+        routes = [
+            ("GET", "/", self.index),
+            ("GET", "/favicon.ico", _no_content),
+            ("GET", "/api/status", self.status),
+            ("GET", "/api/params", self.get_params),
+            ("POST", "/api/params", self.post_params),
+            ("POST", "/api/stop", self.post_stop),
+            ("POST", "/api/operator/release", self.release),
+            ("GET", "/api/events", self.events),
+            ("GET", "/api/capture", self.get_capture),
+            ("POST", "/api/capture", self.post_capture),
+            ("POST", "/api/capture/force", self.capture_force),
+            ("POST", "/api/capture/stop", self.capture_stop),
+            ("GET", "/api/sets/live", self.get_live_set),
+            ("POST", "/api/sets/save", self.save_set),
+            ("POST", "/api/sets/load", self.load_set),
+            ("POST", "/api/sets/diff", self.diff_sets),
+            ("GET", "/api/ws", self.websocket),
+        ]
+        allowed: dict[str, list[str]] = {}
+        for method, path, handler in routes:
+            app.router.add_route(method, path, handler, expect_handler=_expect)
+            if method == "GET":
+                app.router.add_route("HEAD", path, handler, expect_handler=_expect)
+            allowed.setdefault(path, []).append(method)
+        app.router.add_static("/static/", STATIC, show_index=False, expect_handler=_expect)
+
+        async def unrouted(request: web.Request) -> web.Response:
+            # in place of aiohttp's own 404/405, whose Expect handling is aiohttp's default
+            methods = allowed.get(request.path)
+            if methods:
+                return web.json_response({"error": "method not allowed"}, status=405,
+                                         headers={"Allow": ", ".join(methods)})
+            return _error(404, "no such page or endpoint")
+
+        app.router.add_route("*", "/{tail:.*}", unrouted, expect_handler=_expect)
         return app
+
+
+async def _no_content(request: web.Request) -> web.Response:
+    return web.Response(status=204)
+
+
+async def _expect(request: web.Request) -> web.StreamResponse | None:
+    """The Expect header (RFC 9110 10.1.1), answered before any middleware runs: aiohttp's
+    default echoes an unknown value into its answer, a 500 when those bytes are not UTF-8."""
+    if request.version >= (1, 1) and request.headers.get("Expect", "").lower() == "100-continue":
+        await request.writer.write(b"HTTP/1.1 100 Continue\r\n\r\n")
+        request.writer.output_size = 0  # as aiohttp's default: the body has not started
+        return None
+    return _error(417, "only Expect: 100-continue is understood")
 
 
 def _finite(x: float) -> float | None:
