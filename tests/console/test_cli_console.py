@@ -40,7 +40,7 @@ def test_a_short_token_from_the_environment_is_one_line_and_exit_2(tmp_path):
 
 
 @pytest.mark.parametrize("mode, refused", [(0o644, True), (0o640, True), (0o604, True),
-                                           (0o600, False), (0o400, False)])
+                                           (0o600, False), (0o400, False)], ids=oct)
 def test_a_token_file_must_be_readable_by_its_owner_only(tmp_path, mode, refused):
     path = tmp_path / "token"
     path.write_text("alice:a-secret-from-a-file\n")
