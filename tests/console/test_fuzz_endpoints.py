@@ -198,5 +198,4 @@ def test_no_request_gets_a_5xx_or_changes_anything(run):
     assert [e for e in run.events() if e["kind"] == "param"] == before_events
     assert _values(run) == before_values, seen
     assert run.get("/api/status")[1]["state"] == "running"
-    print("SEEN", seen)
     assert seen.get(400, 0) > 0 and seen.get(200, 0) > 0, seen  # bodies were judged
