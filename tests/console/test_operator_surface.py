@@ -86,8 +86,9 @@ def test_the_operator_is_never_starved_and_a_stop_is_never_refused(live_run):
         pages = [raw_request(run.url, "GET", path, BEARER if path.startswith("/api") else [])[0]
                  for path in ("/", "/static/console.js", "/static/uPlot.iife.min.js",
                               "/api/status", "/api/params", "/api/events") * 2]
-        # now use up the operator's own write budget on purpose
-        spent = [_post_k1(run, 4.8 if i % 2 else 4.7) for i in range(20)]
+        # now use up the operator's own write budget on purpose: writes refused for their
+        # content (400) are charged too, and they come back at once, whatever the loop does
+        spent = [_post_k1(run, -1.0) for i in range(40)]
         # a second station, another address, while A holds the console and the budget is
         # gone: its stop is taken
         stop, answer = raw_request(run.url, "POST", "/api/stop", BEARER, source="127.0.0.2")
@@ -98,13 +99,13 @@ def test_the_operator_is_never_starved_and_a_stop_is_never_refused(live_run):
     assert {code for method, code in flood_codes if method == "POST"} <= {401, 429}, flood_codes
     assert writes == [200] * 10, writes  # not one of the operator's writes refused
     assert pages == [200] * len(pages), pages  # nor one of its page loads
-    assert 429 in spent, spent  # the operator's budget really was used up ...
+    assert set(spent) == {400, 429} and 429 in spent[-3:], spent  # the budget was spent ...
     assert stop == 200, answer  # ... and the stop went through anyway
     assert json.loads(answer)["stopping"] is True
     summary = run.finish()
     assert summary["stopped_by_operator"] is True and summary["trip"] is None
     changed = [e for e in run.events() if e["kind"] == "param"]
-    assert len(changed) == 1 + writes.count(200) + spent.count(200)  # nothing of the flood's
+    assert len(changed) == 1 + len(writes)  # nothing of the flood's
 
 
 def _ws_open(url: str, query: str = "") -> tuple[int, socket.socket]:
