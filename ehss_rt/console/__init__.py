@@ -111,7 +111,7 @@ def make_options(console: str | None, stream: str | None, token_file: str | None
         opts.host, opts.port = parse_address(console)
     if stream is not None:
         opts.stream = parse_stream(stream)
-    opts.allow_hosts = [h.strip().strip("[]").lower() for h in allow_hosts or []]
+    opts.allow_hosts = [h.strip().strip("[]").lower().rstrip(".") for h in allow_hosts or []]
     given = (_read_token_file(token_file) if token_file is not None
              else os.environ.get(TOKEN_ENV, ""))
     if given:
