@@ -216,13 +216,13 @@ class Mailbox:
         self.seen_seq = 0
         # the request being handled (see service): its step, entries, refusal, cycle
         self.step = 0
-        self.entries: list[tuple[int, float]] = []
+        self.entries: list[tuple[int, float, float]] = []  # (index, new, old)
         self.refusal: tuple[int, int, float, float] | None = None
         self.applied_at = (0, 0.0)
         self.state_seen = supervisor.state
         _U64.pack_into(self.buf, STATE, supervisor.state)
         self.values = [b.get() for b in self.bindings]  # as published in the block
-        self._publish([(j, v) for j, v in enumerate(self.values)])
+        self._publish([(j, v, v) for j, v in enumerate(self.values)])
 
     def started(self, start_ns: int, period_ns: int) -> None:
         _U64.pack_into(self.buf, START_NS, start_ns)
@@ -268,8 +268,8 @@ class Mailbox:
         if step == 1:  # judged only
             self.applied_at = (k, t_s)
             if self.refusal is None:
-                j, value = self.entries[0]
-                self._refuse(REFUSED_STATE, j, value, self.values[j])
+                j, value, old = self.entries[0]
+                self._refuse(REFUSED_STATE, j, value, old)
         if step <= 2:
             self._publish(self.entries)
         if step <= 3:
@@ -278,14 +278,16 @@ class Mailbox:
         self.seen_seq = self.buf[REQ_SEQ]
         self.step = 0
 
-    def _publish(self, entries: Sequence[tuple[int, float]]) -> None:
-        """The values the loop uses now, for the console: a sequence count around them (odd
-        while rewriting), so a reader never takes a half-written set."""
-        buf, values = self.buf, self.values
+    def _publish(self, entries: Sequence[tuple[int, float, float]]) -> None:
+        """Step 3: the values the loop uses now, read back from the live objects, for the
+        console: a sequence count around them (odd while rewriting), so a reader never takes
+        a half-written set."""
+        buf, values, specs = self.buf, self.values, self.specs
         seq = _U64.unpack_from(buf, LIVE_SEQ)[0]
         _U64.pack_into(buf, LIVE_SEQ, seq + 1)
-        for j, _ in entries:
-            _F64.pack_into(buf, LIVE + 8 * j, values[j])
+        for j, _, _ in entries:
+            values[j] = value = specs[j][3]()
+            _F64.pack_into(buf, LIVE + 8 * j, value)
         _U64.pack_into(buf, LIVE_SEQ, seq + 2)
 
     def _refuse(self, status: int, index: int, asked: float, live: float) -> None:
@@ -320,11 +322,11 @@ class Mailbox:
                 return self._refuse(REFUSED_INVALID, j, value, now)
             if (tighten < 0 and value > now) or (tighten > 0 and value < now):
                 return self._refuse(REFUSED_LOOSEN, j, value, now)
-            entries.append((j, value))
+            entries.append((j, value, now))
             mask |= 1 << j
         if mask & self.watched:  # a rule across values may be concerned: ask the judge
             proposed = self.values.copy()
-            for j, value in entries:
+            for j, value, _ in entries:
                 proposed[j] = value
             status, j, asked, live = self.judge(proposed, mask)  # type: ignore[misc]
             if status != APPLIED:
@@ -333,23 +335,18 @@ class Mailbox:
 
     def _apply(self, k: int, t_s: float) -> None:
         """Step 2, the next cycle: apply all of the entries before this cycle's control step
-        (only the mailbox changes these values, so the judgement still holds; a trip in
-        between refuses it)."""
+        (only the mailbox changes these values, so the judgement and the old values it read
+        still hold; a trip in between refuses it)."""
         self.applied_at = (k, t_s)
         entries = self.entries
         if not entries:
             return
         if self.supervisor.state >= STOPPING:
-            j, value = entries[0]
-            return self._refuse(REFUSED_STATE, j, value, self.values[j])
-        buf, specs, values = self.buf, self.specs, self.values
-        i = ACK_OLD
-        for j, value in entries:
-            _, _, _, get, put = specs[j]
-            _F64.pack_into(buf, i, get())
-            put(value, t_s)
-            values[j] = get()
-            i += 8
+            j, value, old = entries[0]
+            return self._refuse(REFUSED_STATE, j, value, old)
+        specs = self.specs
+        for j, value, _ in entries:
+            specs[j][4](value, t_s)
         return None
 
     def _audit(self) -> None:
@@ -360,11 +357,9 @@ class Mailbox:
         who = buf[WHO:WHO + min(WHO_BYTES, _U64.unpack_from(buf, WHO_LEN)[0])]
         refusal = self.refusal
         if refusal is None:
-            names, values, i = self.names, self.values, ACK_OLD
-            for j, _ in self.entries:
-                audit.put(EVENT_PARAM, k, t_s, _F64.unpack_from(buf, i)[0], values[j],
-                          names[j], who)
-                i += 8
+            names, values = self.names, self.values
+            for j, _, old in self.entries:
+                audit.put(EVENT_PARAM, k, t_s, old, values[j], names[j], who)
         elif audit.free() > 0:  # a refusal is audited too (if there is room)
             status, index, asked, live = refusal
             name = self.names[index] if index < len(self.names) else b""
@@ -378,6 +373,10 @@ class Mailbox:
         k, t_s = self.applied_at
         refusal = self.refusal
         if refusal is None:
+            i = ACK_OLD
+            for _, _, old in self.entries:
+                _F64.pack_into(buf, i, old)
+                i += 8
             _REFUSAL.pack_into(buf, ACK_INDEX, NO_INDEX, 0.0, 0.0)
             _U64.pack_into(buf, ACK_STATUS, APPLIED)
         else:
