@@ -1,7 +1,9 @@
 """Control laws of the paper (Eq. 38, 40-44) and a PID baseline, and their factory.
 
 Every law: constructor (gains, ``dt_s``, ``u_max_v``), ``reset()``,
-``step(reference_m, position_m, velocity_mps=nan) -> volts`` (limited to +-u_max_v), plain-float
+``step(reference_m, position_m, velocity_mps=nan, periods=1) -> volts`` (limited to +-u_max_v;
+``periods``: the sample periods since the previous step, which the loop passes as missed + 1
+after a stall, and each law integrates over, docs/fidelity.md), plain-float
 attributes ``s``, ``velocity_est_mps``, ``rho_hat`` (NaN where a law has none), and two
 plain-float inputs the loop sets every cycle (attribute stores: no call, no allocation):
 
