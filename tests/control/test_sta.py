@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from math import cos, isfinite, sin, sqrt
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ehss_rt.control.sta import SuperTwisting
@@ -15,6 +16,7 @@ D_AMP = 0.5  # d = 0.5 sin t: |d| <= 0.5, |d'| <= 0.5
 K2 = 1.1 * D_AMP  # k2 > sup |d'|
 K1 = 3.0 * sqrt(D_AMP)  # k1 well above 1.5 sqrt(L) for a clean h^2 regime
 STEPS = (1e-2, 3e-3, 1e-3)
+EPS = sys.float_info.epsilon
 
 
 def run_integrator_plant(h: float, disc: str, t_end: float = 20.0) -> dict[str, np.ndarray]:
@@ -69,6 +71,11 @@ steps = st.sampled_from([1e-4, 1e-3, 1e-2])
 
 @settings(max_examples=400, deadline=None)
 @given(s=finite, v=finite, k1=gains, k2=gains, h=steps)
+# Drawn in CI: s+ = 1e-18 from s + h u = 1e-9 - (1e-9 - 1e-18). The law's u is right to
+# 8e-17 relative (against the closed form in 60-digit decimal) and s + h u = r^2 holds there
+# exactly; the residual of 2e-11 x the largest term was the test's: s + h u cancels to ~1e-7
+# relative, and sqrt magnifies that by 1 / (2 sqrt|s+|) (see the tolerance below).
+@example(s=1e-9, v=1e-9, k1=1.0, k2=1e-3, h=1e-3)
 def test_implicit_solves_implicit_equations(
     s: float, v: float, k1: float, k2: float, h: float
 ) -> None:
@@ -80,6 +87,10 @@ def test_implicit_solves_implicit_equations(
     s_next = s + h * u
     scale = abs(s) + h * abs(v) + h * h * k2 + 1e-12
     w = s + h * v
+    # s_next is off its exact value by the rounding of s + h u and of the law's u (a few ulp
+    # of each term): delta. Near s+ = 0 that is most of s+ itself, and the identity's sqrt
+    # turns it into |sqrt(s_next) - sqrt(s+)| <= 2 delta / (sqrt|s_next| + sqrt(delta)).
+    delta = 8.0 * EPS * (abs(s) + h * abs(v_next) + h * k1 * sqrt(abs(s_next)))
     if abs(w) <= h * h * k2:
         # inner branch: lands on the surface, sgn(0) = sigma in [-1, 1]
         assert abs(s_next) <= 1e-9 * scale
@@ -87,13 +98,15 @@ def test_implicit_solves_implicit_equations(
         sigma = (v - v_next) / (h * k2)
         assert -1.0 - 1e-9 <= sigma <= 1.0 + 1e-9
     else:
-        sigma = 1.0 if s_next > 0.0 else -1.0
-        assert sigma == (1.0 if w > 0.0 else -1.0)
+        sigma = 1.0 if w > 0.0 else -1.0
+        assert s_next * sigma >= -delta  # s+ is on w's side (or within rounding of 0)
         assert v_next == pytest.approx(v - h * k2 * sigma, rel=1e-12, abs=1e-15)
         rhs = s + h * (-k1 * sqrt(abs(s_next)) * sigma + v_next)
-        # rounding is relative to the largest term of the identity, h k1 |s+|^(1/2) included
+        # rounding is relative to the largest term of the identity, h k1 |s+|^(1/2) included,
+        # plus the sqrt's magnification of delta
         largest = scale + h * k1 * sqrt(abs(s_next))
-        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * largest)
+        sqrt_rounding = h * k1 * 2.0 * delta / (sqrt(abs(s_next)) + sqrt(delta))
+        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * largest + sqrt_rounding)
     assert abs(v_next - v) <= h * k2 * (1.0 + 1e-9) + 1e-15 * abs(v)
 
 
