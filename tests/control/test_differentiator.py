@@ -9,7 +9,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
+from ehss_rt.control.differentiator import (
+    L_DEFAULT,
+    MAX_SUBSTEPS,
+    LevantDifferentiator,
+    differentiator_for,
+)
 
 STEPS = (1e-2, 3e-3, 1e-3)
 L_SIN = 1.0  # |d^2/dt^2 sin t| <= 1
@@ -113,12 +118,46 @@ def test_euler_update(f: float, z: float, v: float) -> None:
     assert d.z == pytest.approx(z + h * u, rel=1e-12, abs=1e-15)
 
 
-@pytest.mark.parametrize("kwargs", [{"L": 0.0}, {"dt_s": -1.0}, {"discretization": "x"}])
-def test_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
+@pytest.mark.parametrize(("kwargs", "words"), [
+    ({"L": 0.0}, "L must be finite and > 0"),
+    ({"L": float("inf")}, "L must be finite and > 0"),
+    ({"dt_s": -1.0}, "dt_s must be > 0"),
+    ({"dt_s": float("nan")}, "dt_s must be > 0"),
+    ({"discretization": "x"}, "discretization must be one of"),
+    ({"lambda_": 0.0}, "lambda and alpha must be > 0"),
+    ({"alpha": -1.0}, "lambda and alpha must be > 0"),
+])
+def test_rejects_bad_parameters(kwargs: dict[str, object], words: str) -> None:
     args: dict[str, object] = {"L": 1.0, "dt_s": 1e-3}
     args.update(kwargs)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=words):
         LevantDifferentiator(**args)  # type: ignore[arg-type]
+
+
+def test_set_bound_retunes_from_L_and_keeps_the_state() -> None:
+    d = LevantDifferentiator(1.0, 1e-3)
+    for k in range(100):
+        d.step(0.01 * k * 1e-3)
+    z, v = d.z, d.v
+    d.set_bound(4.0)
+    assert (d.L, d.lam, d.alpha) == pytest.approx((4.0, 3.0, 4.4))
+    assert (d.z, d.v) == (z, v)
+    e = 0.01 * 100 * 1e-3 - z
+    u = d.step(0.01 * 100 * 1e-3)  # the new gains from this step on (Euler, Eq. 40)
+    assert u == pytest.approx(v + 3.0 * sqrt(abs(e)) * np.sign(e), rel=1e-12)
+    assert d.v == pytest.approx(v + 1e-3 * 4.4 * np.sign(e), rel=1e-12)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="L must be finite and > 0"):
+            d.set_bound(bad)
+    assert d.L == 4.0
+
+
+def test_differentiator_for_checks_the_sample_time() -> None:
+    assert differentiator_for(1e-3).L == L_DEFAULT
+    d = LevantDifferentiator(2.0, 1e-3)
+    assert differentiator_for(1e-3, d) is d
+    with pytest.raises(ValueError, match="dt_s differs"):
+        differentiator_for(2e-3, d)
 
 
 # -- a gap: step(f, periods) after skipped periods ------------------------------------------

@@ -88,19 +88,19 @@ def test_differentiator_and_do_settings() -> None:
 
 
 @pytest.mark.parametrize(
-    "cfg",
+    ("cfg", "words"),
     [
-        {"kind": "lqr"},
-        {"preset": "lab"},
-        {"gains": {}},
-        {"sta": {"k3": 1.0}},
-        {"do": {"form": "nominal"}},
-        {"sta": {"discretization": "rk4"}},
-        {"sta": 3},
+        ({"kind": "lqr"}, "controller.kind must be one of"),
+        ({"preset": "lab"}, "controller.preset must be one of"),
+        ({"gains": {}}, "unknown key controller.gains"),
+        ({"sta": {"k3": 1.0}}, "unknown key controller.sta.k3"),
+        ({"do": {"form": "nominal"}}, "form must be one of"),
+        ({"sta": {"discretization": "rk4"}}, "discretization must be one of"),
+        ({"sta": 3}, "controller.sta must be a table, got int"),
     ],
 )
-def test_rejects_bad_config(cfg: dict[str, object]) -> None:
-    with pytest.raises(ValueError):
+def test_rejects_bad_config(cfg: dict[str, object], words: str) -> None:
+    with pytest.raises(ValueError, match=words):
         make_controller(cfg, 1e-3)
 
 

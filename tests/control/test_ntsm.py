@@ -50,8 +50,11 @@ def test_true_mode_nan_velocity_falls_back_to_error() -> None:
 
 
 def test_rejects_bad_velocity_source() -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="velocity must be one of"):
         NtsmSta(10.0, 0.008, 1.0, 1e-3, velocity="estimated")
+    for beta1 in (-0.1, nan):
+        with pytest.raises(ValueError, match="beta1 must be finite and >= 0"):
+            NtsmSta(10.0, 0.008, beta1, 1e-3)
 
 
 def test_perfect_ramp_tracking_is_on_the_surface():
@@ -75,3 +78,20 @@ def test_perfect_ramp_tracking_with_the_differentiator_converges_to_the_surface(
     # The differentiator is exact on a ramp (f'' = 0) after its transient: |s2| far below
     # the 4.6e-4 of the step-only surface.
     assert abs(c.s) < 1e-8
+
+
+def test_set_gains_moves_the_surface_and_keeps_the_state() -> None:
+    c = NtsmSta(10.0, 0.008, 1.0, 1e-3, velocity="true")
+    for _ in range(20):
+        c.step(0.15, 0.05, 0.02)
+    v = c.sta.v
+    c.set_gains(k3=5.0, k4=0.1, beta1=2.0)
+    assert (c.sta.k1, c.sta.k2, c.beta1, c.sta.v) == (5.0, 0.1, 2.0, v)
+    u = c.step(0.15, 0.05, 0.02)
+    s2 = -0.1 + 2.0 * 0.02 ** (5.0 / 3.0)  # Eq. 43 with the new beta1
+    assert c.s == pytest.approx(s2, rel=1e-12)
+    assert u == pytest.approx(v + 5.0 * abs(s2) ** 0.5, rel=1e-12)  # Eq. 44, s2 < 0
+    for bad, words in (({"beta1": -1.0}, "beta1 must be"), ({"k3": nan}, "STA gains must be")):
+        with pytest.raises(ValueError, match=words):
+            c.set_gains(**bad)
+    assert (c.beta1, c.sta.k1) == (2.0, 5.0)

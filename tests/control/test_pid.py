@@ -27,28 +27,31 @@ def test_filtered_derivative_of_ramp() -> None:
     assert c.velocity_est_mps == pytest.approx(0.1, rel=0.06)
 
 
-def saturated_run(anti_windup: bool) -> tuple[float, float]:
-    """x' = 0.1 sat(u), |u| <= 1, kp = 2, ki = 0.1 (critically damped when unsaturated)."""
+def saturated_run(anti_windup: bool, target: float = 1.0) -> tuple[float, float]:
+    """x' = 0.1 sat(u), |u| <= 1, kp = 2, ki = 0.1 (critically damped when unsaturated);
+    the largest excursion past the target and the largest integral, both signed toward it."""
     dt, kp, ki = 1e-3, 2.0, 0.1
     c = Pid(kp=kp, ki=ki, kd=0.0, tf_s=0.01, dt_s=dt, u_max_v=1.0)
     x, x_max, i_max, integral = 0.0, 0.0, 0.0, 0.0
+    sign = 1.0 if target > 0.0 else -1.0
     for _ in range(60_000):
         if anti_windup:
-            u = c.step(1.0, x)
+            u = c.step(target, x)
             integral = c.integral
         else:  # reference: the same PID with a free integrator
-            e = 1.0 - x
+            e = target - x
             u = max(-1.0, min(1.0, kp * e + ki * integral))
             integral += e * dt
         x += dt * 0.1 * u
-        x_max = max(x_max, x)
-        i_max = max(i_max, integral)
+        x_max = max(x_max, sign * x)
+        i_max = max(i_max, sign * integral)
     return x_max, i_max
 
 
-def test_anti_windup_limits_integral_and_overshoot() -> None:
-    x_aw, i_aw = saturated_run(True)
-    x_free, i_free = saturated_run(False)
+@pytest.mark.parametrize("target", [1.0, -1.0])  # -1: recovery from negative saturation
+def test_anti_windup_limits_integral_and_overshoot(target: float) -> None:
+    x_aw, i_aw = saturated_run(True, target)
+    x_free, i_free = saturated_run(False, target)
     # saturated for ~5 s with e ~ 1: a free integrator reaches several m s
     assert i_free > 3.0 and x_free > 1.1
     # clamping: no integration while saturated (e > 0.5 here), only in the linear phase
@@ -62,11 +65,22 @@ def test_output_limited() -> None:
     assert c.step(-1.0, 0.0) == -7.0
 
 
-def test_rejects_bad_parameters() -> None:
-    with pytest.raises(ValueError):
-        Pid(kp=-1.0)
-    with pytest.raises(ValueError):
-        Pid(tf_s=0.0)
+@pytest.mark.parametrize(("kwargs", "words"), [
+    ({"kp": -1.0}, "kp must be finite and >= 0"),
+    ({"ki": math.inf}, "ki must be finite and >= 0"),
+    ({"kd": -1e-9}, "kd must be finite and >= 0"),
+    ({"tf_s": 0.0}, "tf_s must be > 0"),
+    ({"tf_s": math.nan}, "tf_s must be > 0"),
+    ({"dt_s": 0.0}, "dt_s must be > 0"),
+    ({"u_max_v": 0.0}, "u_max_v must be > 0"),
+])
+def test_rejects_bad_parameters(kwargs: dict[str, float], words: str) -> None:
+    with pytest.raises(ValueError, match=words):
+        Pid(**kwargs)
+
+
+def test_zero_gains_are_allowed() -> None:
+    assert Pid(kp=0.0, ki=0.0, kd=0.0).step(1.0, 0.0) == 0.0
 
 
 # -- a gap: step(..., periods) after skipped periods ---------------------------------------
@@ -97,3 +111,25 @@ def test_a_gap_on_a_ramp_leaves_the_filtered_derivative_as_every_sample_would() 
             gap.step(0.0, 0.05 + 0.1 * k * dt, math.nan, 100 if k == 199 else 1)
     assert gap.velocity_est_mps == pytest.approx(every.velocity_est_mps, rel=1e-9)
     assert gap.x_f == pytest.approx(every.x_f, rel=1e-12)
+
+
+def test_set_gains_keeps_the_integral_term_and_is_checked() -> None:
+    c = Pid(kp=10.0, ki=2.0, kd=0.0, dt_s=1e-3)
+    for _ in range(100):
+        c.step(0.1, 0.05)
+    term = c.ki * c.integral
+    c.set_gains(ki=8.0)
+    assert c.ki * c.integral == pytest.approx(term, rel=1e-12)  # bumpless
+    c.set_gains(ki=0.0)
+    assert c.integral == 0.0
+    c.set_gains(kp=1.0, kd=2.0, tf_s=0.05)
+    assert (c.kp, c.kd, c.tf_s) == (1.0, 2.0, 0.05)
+    x_f = c.x_f
+    c.step(0.1, 0.06)  # the new filter constant from this step on: a = 1 - exp(-dt / tf)
+    assert c.x_f == pytest.approx(x_f + (1.0 - exp(-1e-3 / 0.05)) * (0.06 - x_f), rel=1e-12)
+    assert c.velocity_est_mps == pytest.approx((0.06 - x_f) / 0.05, rel=1e-12)
+    for bad, words in (({"kp": -1.0}, "kp must be"), ({"ki": math.nan}, "ki must be"),
+                       ({"kd": math.inf}, "kd must be"), ({"tf_s": 0.0}, "tf_s must be > 0")):
+        with pytest.raises(ValueError, match=words):
+            c.set_gains(**bad)
+    assert (c.kp, c.ki, c.kd, c.tf_s) == (1.0, 0.0, 2.0, 0.05)

@@ -180,14 +180,21 @@ def test_attributes_are_plain_floats_and_slots() -> None:
         c.foo = 1.0  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [{"k1": -1.0}, {"dt_s": 0.0}, {"u_max_v": 0.0}, {"discretization": "rk4"}],
-)
-def test_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
+@pytest.mark.parametrize(("kwargs", "words"), [
+    ({"k1": -1.0}, "STA gains must be finite and >= 0"),
+    ({"k2": -1e-9}, "STA gains must be finite and >= 0"),
+    ({"k1": float("inf")}, "STA gains must be finite and >= 0"),
+    ({"k2": float("nan")}, "STA gains must be finite and >= 0"),
+    ({"dt_s": 0.0}, "dt_s must be > 0"),
+    ({"dt_s": float("inf")}, "dt_s must be > 0"),
+    ({"u_max_v": 0.0}, "u_max_v must be > 0"),
+    ({"u_max_v": float("nan")}, "u_max_v must be > 0"),
+    ({"discretization": "rk4"}, "discretization must be one of"),
+])
+def test_rejects_bad_parameters(kwargs: dict[str, object], words: str) -> None:
     args: dict[str, object] = {"k1": 4.7, "k2": 0.01, "dt_s": 1e-3}
     args.update(kwargs)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=words):
         SuperTwisting(**args)  # type: ignore[arg-type]
 
 
@@ -226,3 +233,72 @@ def test_a_gap_in_saturation_does_not_wind_up(disc: str) -> None:
     assert c.update(-0.05, 20.0) == 10.0 and c.v == 0.0
     assert c.update(-0.05, 20.0, 500) == 10.0 and c.v == 0.0
     assert c.update(-0.05, -20.0, 1) == -10.0 and c.v > 0.0  # low: integrates back up
+
+
+# -- the clamp and the anti-windup, both ways -----------------------------------------------
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_the_clamp_keeps_the_commands_sign(disc: str) -> None:
+    """|u| <= u_max cannot tell -u_max from +u_max: the sign is checked each way."""
+    c = SuperTwisting(4.7, 0.01, 1e-3, u_max_v=2.0, discretization=disc)
+    assert c.update(1.0) == -2.0 and c.saturated and c.u_unlimited_v < -2.0
+    c.reset()
+    assert c.update(-1.0) == 2.0 and c.saturated and c.u_unlimited_v > 2.0
+    c.reset()
+    u = c.update(0.01)  # inside the limits: passed through
+    assert -2.0 < u < 0.0 and u == c.u_unlimited_v and not c.saturated
+    c.reset()
+    assert c.update(0.0, -2.0) == -2.0 and not c.saturated  # at the limit is not beyond it
+
+
+def test_at_the_limit_the_integrator_still_integrates() -> None:
+    """Conditioned integration freezes v only beyond the limit: at u = u_max exactly
+    (k1 sqrt(1e-300) vanishes against 2 V) it integrates on."""
+    c = SuperTwisting(4.7, 0.01, 1e-3, u_max_v=2.0)
+    assert c.update(-1e-300, 2.0) == 2.0 and c.v == pytest.approx(1e-5, rel=1e-12)
+    c.reset()
+    assert c.update(1e-300, -2.0) == -2.0 and c.v == pytest.approx(-1e-5, rel=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_anti_windup_recovers_from_negative_saturation(disc: str) -> None:
+    """The mirror of test_anti_windup_keeps_integrator_bounded: a step to -1, u saturated
+    at -u_max for ~10 s."""
+    h = 1e-3
+    runs = {}
+    for aw in (True, False):
+        c = SuperTwisting(2.0, 0.5, h, u_max_v=1.0, discretization=disc, anti_windup=aw)
+        x, xs, vs = 0.0, [], []
+        for _ in range(30_000):
+            x += h * 0.1 * c.step(-1.0, x)
+            xs.append(x)
+            vs.append(c.v)
+        runs[aw] = (np.array(xs), np.array(vs))
+    (x_aw, v_aw), (x_no, v_no) = runs[True], runs[False]
+    assert np.min(v_no) < -3.0
+    assert np.min(v_aw) >= -1.0 - 0.5 * 1e-3 - 1e-9
+    assert -1.0 - np.min(x_no) > 0.3
+    assert -1.0 - np.min(x_aw) < 0.25 * (-1.0 - np.min(x_no))
+    assert abs(x_aw[-1] + 1.0) < 0.01  # and it does come back to the reference
+
+
+def test_set_gains_is_bumpless_and_checked() -> None:
+    c = SuperTwisting(4.7, 0.01, 1e-3)
+    for _ in range(50):
+        c.update(-0.04)
+    v = c.v
+    c.set_gains(k1=2.0)
+    assert (c.k1, c.k2, c.v) == (2.0, 0.01, v)
+    assert c.update(-0.04) == pytest.approx(v + 2.0 * 0.2, rel=1e-12)
+    c.set_gains(k2=0.5)
+    assert c.v == pytest.approx(v + 1e-5, rel=1e-12)
+    c.update(-0.04)
+    assert c.v == pytest.approx(v + 1e-5 + 1e-3 * 0.5, rel=1e-12)
+    i = SuperTwisting(4.7, 0.01, 1e-3, discretization="implicit")
+    i.set_gains(k1=1.0, k2=1e-3)  # the implicit form's precomputed h k1, h^2 k2 follow
+    i.v = 1e-9
+    assert i.update(1e-9) == pytest.approx(-9.99999999000002e-07, rel=1e-12)
+    for bad in ({"k1": -1.0}, {"k2": float("nan")}, {"k1": float("inf")}):
+        with pytest.raises(ValueError, match="STA gains must be finite and >= 0"):
+            c.set_gains(**bad)
+    assert (c.k1, c.k2) == (2.0, 0.5)

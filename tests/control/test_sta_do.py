@@ -81,11 +81,15 @@ def test_paper_form_stays_finite_and_clamped() -> None:
 
 def test_defaults_and_validation() -> None:
     assert 0.0 < B0_DEFAULT and 0.0 < W_Q_DEFAULT_RAD_S < 21.0 / 5.0
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="form must be one of"):
         StaDo(4.7, 0.01, 1e-3, form="nominal")
-    with pytest.raises(ValueError):
-        StaDo(4.7, 0.01, 1e-3, b0=0.0)
-    with pytest.raises(ValueError):
+    for b0 in (0.0, -0.008, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="b0 must be finite and > 0"):
+            StaDo(4.7, 0.01, 1e-3, b0=b0)
+    for w_q in (0.0, float("inf")):
+        with pytest.raises(ValueError, match="w_q_rad_s must be finite and > 0"):
+            StaDo(4.7, 0.01, 1e-3, w_q_rad_s=w_q)
+    with pytest.raises(ValueError, match="differentiator dt_s differs"):
         StaDo(4.7, 0.01, 1e-3, differentiator=LevantDifferentiator(1.0, 2e-3))
 
 
@@ -149,3 +153,49 @@ def test_a_gap_beyond_the_substeps_filters_this_sample_over_it() -> None:
     raw = 0.01 - b0 * 1.0
     assert c.rho_hat == pytest.approx(rho_before + (1.0 - exp(-w_q * periods * h))
                                       * (raw - rho_before), rel=1e-9)
+
+
+# -- at saturation: the anti-windup sees the total command ----------------------------------
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_the_integrator_freezes_on_the_total_command(sign: float) -> None:
+    """The STA's own part (k1 sqrt|s| ~ 1.5 V) is inside the limit; the compensation
+    -rho_f / b0 (~ sign 50 V) takes the total past it. Pushing further in: v is frozen and
+    the output is the limit of the total's sign; the other way: v integrates."""
+    b0 = 0.01
+    c = StaDo(4.7, 0.01, 1e-3, b0=b0, w_q_rad_s=1e-9)  # the filter holds rho_hat
+    c.step(0.15, 0.15 - sign * 0.1)  # s = -sign 0.1: the STA asks for +sign 1.5 V
+    c.sta.reset()
+    c.rho_hat = -sign * 50.0 * b0
+    c.u_applied_v = 0.0
+    assert c.step(0.15, 0.15 - sign * 0.1) == sign * 10.0
+    assert c.sta.saturated and c.sta.v == 0.0  # integrating would push further in: frozen
+    c.rho_hat = sign * 50.0 * b0  # the compensation now takes the total past the other limit
+    assert c.step(0.15, 0.15 - sign * 0.1) == -sign * 10.0
+    assert c.sta.v == pytest.approx(sign * 1e-5, rel=1e-9)  # integrating pulls it back: on
+
+
+def test_set_gains_keeps_the_compensation_and_is_checked() -> None:
+    c = StaDo(4.7, 0.01, 1e-3, b0=0.01, w_q_rad_s=1.0)
+    for k in range(200):
+        c.step(0.15, 0.05 + 1e-5 * k)
+        c.u_applied_v = 1.0
+    compensation, v = -c.rho_hat / c.b0, c.sta.v
+    c.set_gains(k1=2.0, b0=0.02, w_q_rad_s=5.0)
+    assert -c.rho_hat / c.b0 == pytest.approx(compensation, rel=1e-12)  # rescaled by b0
+    assert (c.sta.k1, c.sta.v, c.b0, c.w_q_rad_s) == (2.0, v, 0.02, 5.0)
+    rho_f = c.rho_hat
+    c.step(0.15, 0.05 + 1e-5 * 200)  # the new filter constant: a = 1 - exp(-w_q dt)
+    assert c.rho_hat == pytest.approx(rho_f + (1.0 - exp(-5.0e-3)) * (c.rho_raw - rho_f),
+                                      rel=1e-12)
+    assert c.rho_raw == pytest.approx(c.velocity_est_mps - 0.02 * 1.0, rel=1e-12)
+    paper = StaDo(4.7, 0.01, 1e-3, form="paper")
+    paper.step(0.15, 0.05)
+    rho = paper.rho_hat
+    paper.set_gains(b0=0.5)  # the paper's form has no b0 in its observer: nothing rescaled
+    assert paper.rho_hat == rho
+    for bad, words in (({"b0": 0.0}, "b0 must be"), ({"w_q_rad_s": -1.0}, "w_q_rad_s must be"),
+                       ({"k2": -1.0}, "STA gains must be")):
+        with pytest.raises(ValueError, match=words):
+            c.set_gains(**bad)
+    assert (c.b0, c.w_q_rad_s, c.sta.k2) == (0.02, 5.0, 0.01)
