@@ -152,7 +152,7 @@ class LevantDifferentiator:
                 r = 2.0 * c / (a + sqrt(a * a + 4.0 * c))
                 v = v - self._halpha
                 u = v - self.lam * r
-            elif b <= h2alpha:
+            elif b <= h2alpha:  # at b = +-h^2 alpha both neighbours agree (r = 0): < or <=
                 v = v + b / h
                 u = (f - z) / h
             else:

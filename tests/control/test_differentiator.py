@@ -163,15 +163,17 @@ def test_differentiator_for_checks_the_sample_time() -> None:
 # -- a gap: step(f, periods) after skipped periods ------------------------------------------
 
 @pytest.mark.parametrize("disc", ["euler", "implicit"])
-def test_a_gap_on_a_ramp_loses_nothing(disc: str) -> None:
+@pytest.mark.parametrize("periods", [150, MAX_SUBSTEPS + 1])  # the most it substeps
+def test_a_gap_on_a_ramp_loses_nothing(disc: str, periods: int) -> None:
     """On a ramp the gap's missing samples are on the line between the samples around it, so
     the differentiator told the gap ends where the one that saw every sample does."""
     h, slope = 1e-3, 0.02
     every, gap = (LevantDifferentiator(1.0, h, discretization=disc) for _ in range(2))
-    for k in range(300):
+    last = 29 + periods  # the samples after 29 up to it missed
+    for k in range(last + 1):
         every.step(0.05 + slope * k * h)
-        if k < 150 or k == 299:
-            gap.step(0.05 + slope * k * h, 299 - 149 if k == 299 else 1)
+        if k < 30 or k == last:
+            gap.step(0.05 + slope * k * h, periods if k == last else 1)
     assert gap.u == pytest.approx(every.u, rel=1e-9)
     assert (gap.z, gap.v) == pytest.approx((every.z, every.v), rel=1e-9)
 

@@ -95,3 +95,13 @@ def test_set_gains_moves_the_surface_and_keeps_the_state() -> None:
         with pytest.raises(ValueError, match=words):
             c.set_gains(**bad)
     assert (c.beta1, c.sta.k1) == (2.0, 5.0)
+
+
+def test_a_gap_is_integrated_by_the_sta_core() -> None:
+    """Eq. 44's integral term over a gap: s2 < 0 all along, so v grows by h k4 for every
+    period that passed, the skipped ones too."""
+    h, k4 = 1e-3, 0.008
+    c = NtsmSta(10.0, k4, 1.0, h, velocity="true")
+    c.step(0.15, 0.05, 0.0)
+    c.step(0.15, 0.05, 0.0, 40)
+    assert c.sta.v == pytest.approx(41 * h * k4, rel=1e-12)

@@ -249,6 +249,7 @@ def test_the_clamp_keeps_the_commands_sign(disc: str) -> None:
     assert -2.0 < u < 0.0 and u == c.u_unlimited_v and not c.saturated
     c.reset()
     assert c.update(0.0, -2.0) == -2.0 and not c.saturated  # at the limit is not beyond it
+    assert c.update(0.0, 2.0) == 2.0 and not c.saturated
 
 
 def test_at_the_limit_the_integrator_still_integrates() -> None:

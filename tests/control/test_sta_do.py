@@ -120,16 +120,19 @@ def test_known_input_is_the_reported_applied_command(form: str) -> None:
 
 # -- a gap: step(..., periods) after skipped periods ---------------------------------------
 
-def test_a_gap_on_a_ramp_with_the_command_held_is_as_if_every_sample_came() -> None:
+@pytest.mark.parametrize("periods", [150, MAX_SUBSTEPS + 1])  # the most it substeps
+def test_a_gap_on_a_ramp_with_the_command_held_is_as_if_every_sample_came(periods: int
+                                                                           ) -> None:
     """The valve held its command through the gap and the load moved on a line: the law told
     the gap ends where the law that saw every sample (with that command held) does."""
     h = 1e-3
     every, gap = StaDo(4.7, 0.01, h), StaDo(4.7, 0.01, h)
-    for k in range(400):
+    last = 250 + periods - 1
+    for k in range(last + 1):
         x = 0.05 + 0.01 * k * h
         u = every.step(0.15, x)
-        if k < 250 or k == 399:
-            u_gap = gap.step(0.15, x, 0.0, 399 - 249 if k == 399 else 1)
+        if k < 250 or k == last:
+            u_gap = gap.step(0.15, x, 0.0, periods if k == last else 1)
             gap.u_applied_v = u_gap
         if k < 250:
             every.u_applied_v = u
@@ -146,11 +149,12 @@ def test_a_gap_beyond_the_substeps_filters_this_sample_over_it() -> None:
     h, w_q, b0, periods = 1e-3, 2.0, 0.01, MAX_SUBSTEPS + 50
     c = StaDo(4.7, 0.01, h, b0=b0, w_q_rad_s=w_q)
     c.step(0.15, 0.05)
-    c.u_applied_v = 1.0
+    c.u_applied_v = 0.5
     rho_before = c.rho_hat
     c.step(0.15, 0.05 + 0.01 * periods * h, 0.0, periods)
     assert c.velocity_est_mps == pytest.approx(0.01, rel=1e-9)  # the gap's slope
-    raw = 0.01 - b0 * 1.0
+    raw = 0.01 - b0 * 0.5
+    assert c.rho_raw == pytest.approx(raw, rel=1e-9)
     assert c.rho_hat == pytest.approx(rho_before + (1.0 - exp(-w_q * periods * h))
                                       * (raw - rho_before), rel=1e-9)
 
