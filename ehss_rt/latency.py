@@ -29,7 +29,8 @@ class _IdleIO:
     def read(self) -> PositionSample:
         return self.sample
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float) -> float:
+    def step(self, reference_m: float, position_m: float, velocity_mps: float,
+             periods: int) -> float:
         return 0.0
 
     def reset(self) -> None:

@@ -113,7 +113,8 @@ def test_nan_from_the_controller_trips(tmp_path: Path):
         def reset(self) -> None:
             pass
 
-        def step(self, reference_m: float, position_m: float, velocity_mps: float) -> float:
+        def step(self, reference_m: float, position_m: float, velocity_mps: float,
+                 periods: int) -> float:
             self.n += 1
             return float("nan") if self.n > 50 else 1.0
 
