@@ -76,6 +76,9 @@ steps = st.sampled_from([1e-4, 1e-3, 1e-2])
 # exactly; the residual of 2e-11 x the largest term was the test's: s + h u cancels to ~1e-7
 # relative, and sqrt magnifies that by 1 / (2 sqrt|s+|) (see the tolerance below).
 @example(s=1e-9, v=1e-9, k1=1.0, k2=1e-3, h=1e-3)
+# Drawn later: w = h^2 k2 to rounding, s+ = -1e-23 from v - h k2 = 1e-3 - 1e-3 (a few ulp of
+# 1e-3, times h): inside delta, whose terms are the inputs', not the cancelled results'.
+@example(s=0.0, v=1e-3, k1=1.0, k2=10.0, h=1e-4)
 def test_implicit_solves_implicit_equations(
     s: float, v: float, k1: float, k2: float, h: float
 ) -> None:
@@ -87,10 +90,11 @@ def test_implicit_solves_implicit_equations(
     s_next = s + h * u
     scale = abs(s) + h * abs(v) + h * h * k2 + 1e-12
     w = s + h * v
-    # s_next is off its exact value by the rounding of s + h u and of the law's u (a few ulp
-    # of each term): delta. Near s+ = 0 that is most of s+ itself, and the identity's sqrt
+    # s_next is off its exact value by the rounding of s + h u and of the law's u, which
+    # cancels terms of the inputs' size (w = s + h v, v+ = v - h k2 sigma): a few ulp of
+    # each input term, delta. Near s+ = 0 that is most of s+ itself, and the identity's sqrt
     # turns it into |sqrt(s_next) - sqrt(s+)| <= 2 delta / (sqrt|s_next| + sqrt(delta)).
-    delta = 8.0 * EPS * (abs(s) + h * abs(v_next) + h * k1 * sqrt(abs(s_next)))
+    delta = 8.0 * EPS * (abs(s) + h * abs(v) + h * h * k2 + h * k1 * sqrt(abs(s_next)))
     if abs(w) <= h * h * k2:
         # inner branch: lands on the surface, sgn(0) = sigma in [-1, 1]
         assert abs(s_next) <= 1e-9 * scale
