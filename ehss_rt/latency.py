@@ -30,7 +30,7 @@ class _IdleIO:
         return self.sample
 
     def step(self, reference_m: float, position_m: float, velocity_mps: float,
-             periods: int = 1) -> float:
+             periods: int) -> float:
         return 0.0
 
     def reset(self) -> None:

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from math import cos, isfinite, sin, sqrt
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from ehss_rt.control.sta import SuperTwisting
@@ -15,6 +16,7 @@ D_AMP = 0.5  # d = 0.5 sin t: |d| <= 0.5, |d'| <= 0.5
 K2 = 1.1 * D_AMP  # k2 > sup |d'|
 K1 = 3.0 * sqrt(D_AMP)  # k1 well above 1.5 sqrt(L) for a clean h^2 regime
 STEPS = (1e-2, 3e-3, 1e-3)
+EPS = sys.float_info.epsilon
 
 
 def run_integrator_plant(h: float, disc: str, t_end: float = 20.0) -> dict[str, np.ndarray]:
@@ -69,6 +71,14 @@ steps = st.sampled_from([1e-4, 1e-3, 1e-2])
 
 @settings(max_examples=400, deadline=None)
 @given(s=finite, v=finite, k1=gains, k2=gains, h=steps)
+# Drawn in CI: s+ = 1e-18 from s + h u = 1e-9 - (1e-9 - 1e-18). The law's u is right to
+# 8e-17 relative (against the closed form in 60-digit decimal) and s + h u = r^2 holds there
+# exactly; the residual of 2e-11 x the largest term was the test's: s + h u cancels to ~1e-7
+# relative, and sqrt magnifies that by 1 / (2 sqrt|s+|) (see the tolerance below).
+@example(s=1e-9, v=1e-9, k1=1.0, k2=1e-3, h=1e-3)
+# Drawn later: w = h^2 k2 to rounding, s+ = -1e-23 from v - h k2 = 1e-3 - 1e-3 (a few ulp of
+# 1e-3, times h): inside delta, whose terms are the inputs', not the cancelled results'.
+@example(s=0.0, v=1e-3, k1=1.0, k2=10.0, h=1e-4)
 def test_implicit_solves_implicit_equations(
     s: float, v: float, k1: float, k2: float, h: float
 ) -> None:
@@ -80,6 +90,11 @@ def test_implicit_solves_implicit_equations(
     s_next = s + h * u
     scale = abs(s) + h * abs(v) + h * h * k2 + 1e-12
     w = s + h * v
+    # s_next is off its exact value by the rounding of s + h u and of the law's u, which
+    # cancels terms of the inputs' size (w = s + h v, v+ = v - h k2 sigma): a few ulp of
+    # each input term, delta. Near s+ = 0 that is most of s+ itself, and the identity's sqrt
+    # turns it into |sqrt(s_next) - sqrt(s+)| <= 2 delta / (sqrt|s_next| + sqrt(delta)).
+    delta = 8.0 * EPS * (abs(s) + h * abs(v) + h * h * k2 + h * k1 * sqrt(abs(s_next)))
     if abs(w) <= h * h * k2:
         # inner branch: lands on the surface, sgn(0) = sigma in [-1, 1]
         assert abs(s_next) <= 1e-9 * scale
@@ -87,13 +102,15 @@ def test_implicit_solves_implicit_equations(
         sigma = (v - v_next) / (h * k2)
         assert -1.0 - 1e-9 <= sigma <= 1.0 + 1e-9
     else:
-        sigma = 1.0 if s_next > 0.0 else -1.0
-        assert sigma == (1.0 if w > 0.0 else -1.0)
+        sigma = 1.0 if w > 0.0 else -1.0
+        assert s_next * sigma >= -delta  # s+ is on w's side (or within rounding of 0)
         assert v_next == pytest.approx(v - h * k2 * sigma, rel=1e-12, abs=1e-15)
         rhs = s + h * (-k1 * sqrt(abs(s_next)) * sigma + v_next)
-        # rounding is relative to the largest term of the identity, h k1 |s+|^(1/2) included
+        # rounding is relative to the largest term of the identity, h k1 |s+|^(1/2) included,
+        # plus the sqrt's magnification of delta
         largest = scale + h * k1 * sqrt(abs(s_next))
-        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * largest)
+        sqrt_rounding = h * k1 * 2.0 * delta / (sqrt(abs(s_next)) + sqrt(delta))
+        assert s_next == pytest.approx(rhs, rel=1e-9, abs=1e-12 * largest + sqrt_rounding)
     assert abs(v_next - v) <= h * k2 * (1.0 + 1e-9) + 1e-15 * abs(v)
 
 
@@ -167,14 +184,21 @@ def test_attributes_are_plain_floats_and_slots() -> None:
         c.foo = 1.0  # type: ignore[attr-defined]
 
 
-@pytest.mark.parametrize(
-    "kwargs",
-    [{"k1": -1.0}, {"dt_s": 0.0}, {"u_max_v": 0.0}, {"discretization": "rk4"}],
-)
-def test_rejects_bad_parameters(kwargs: dict[str, object]) -> None:
+@pytest.mark.parametrize(("kwargs", "words"), [
+    ({"k1": -1.0}, "STA gains must be finite and >= 0"),
+    ({"k2": -1e-9}, "STA gains must be finite and >= 0"),
+    ({"k1": float("inf")}, "STA gains must be finite and >= 0"),
+    ({"k2": float("nan")}, "STA gains must be finite and >= 0"),
+    ({"dt_s": 0.0}, "dt_s must be > 0"),
+    ({"dt_s": float("inf")}, "dt_s must be > 0"),
+    ({"u_max_v": 0.0}, "u_max_v must be > 0"),
+    ({"u_max_v": float("nan")}, "u_max_v must be > 0"),
+    ({"discretization": "rk4"}, "discretization must be one of"),
+])
+def test_rejects_bad_parameters(kwargs: dict[str, object], words: str) -> None:
     args: dict[str, object] = {"k1": 4.7, "k2": 0.01, "dt_s": 1e-3}
     args.update(kwargs)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=words):
         SuperTwisting(**args)  # type: ignore[arg-type]
 
 
@@ -213,3 +237,73 @@ def test_a_gap_in_saturation_does_not_wind_up(disc: str) -> None:
     assert c.update(-0.05, 20.0) == 10.0 and c.v == 0.0
     assert c.update(-0.05, 20.0, 500) == 10.0 and c.v == 0.0
     assert c.update(-0.05, -20.0, 1) == -10.0 and c.v > 0.0  # low: integrates back up
+
+
+# -- the clamp and the anti-windup, both ways -----------------------------------------------
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_the_clamp_keeps_the_commands_sign(disc: str) -> None:
+    """|u| <= u_max cannot tell -u_max from +u_max: the sign is checked each way."""
+    c = SuperTwisting(4.7, 0.01, 1e-3, u_max_v=2.0, discretization=disc)
+    assert c.update(1.0) == -2.0 and c.saturated and c.u_unlimited_v < -2.0
+    c.reset()
+    assert c.update(-1.0) == 2.0 and c.saturated and c.u_unlimited_v > 2.0
+    c.reset()
+    u = c.update(0.01)  # inside the limits: passed through
+    assert -2.0 < u < 0.0 and u == c.u_unlimited_v and not c.saturated
+    c.reset()
+    assert c.update(0.0, -2.0) == -2.0 and not c.saturated  # at the limit is not beyond it
+    assert c.update(0.0, 2.0) == 2.0 and not c.saturated
+
+
+def test_at_the_limit_the_integrator_still_integrates() -> None:
+    """Conditioned integration freezes v only beyond the limit: at u = u_max exactly
+    (k1 sqrt(1e-300) vanishes against 2 V) it integrates on."""
+    c = SuperTwisting(4.7, 0.01, 1e-3, u_max_v=2.0)
+    assert c.update(-1e-300, 2.0) == 2.0 and c.v == pytest.approx(1e-5, rel=1e-12)
+    c.reset()
+    assert c.update(1e-300, -2.0) == -2.0 and c.v == pytest.approx(-1e-5, rel=1e-12)
+
+
+@pytest.mark.parametrize("disc", ["euler", "implicit"])
+def test_anti_windup_recovers_from_negative_saturation(disc: str) -> None:
+    """The mirror of test_anti_windup_keeps_integrator_bounded: a step to -1, u saturated
+    at -u_max for ~10 s."""
+    h = 1e-3
+    runs = {}
+    for aw in (True, False):
+        c = SuperTwisting(2.0, 0.5, h, u_max_v=1.0, discretization=disc, anti_windup=aw)
+        x, xs, vs = 0.0, [], []
+        for _ in range(30_000):
+            x += h * 0.1 * c.step(-1.0, x)
+            xs.append(x)
+            vs.append(c.v)
+        runs[aw] = (np.array(xs), np.array(vs))
+    (x_aw, v_aw), (x_no, v_no) = runs[True], runs[False]
+    assert np.min(v_no) < -3.0
+    assert np.min(v_aw) >= -1.0 - 0.5 * 1e-3 - 1e-9
+    assert -1.0 - np.min(x_no) > 0.3
+    assert -1.0 - np.min(x_aw) < 0.25 * (-1.0 - np.min(x_no))
+    assert abs(x_aw[-1] + 1.0) < 0.01  # and it does come back to the reference
+
+
+def test_set_gains_is_bumpless_and_checked() -> None:
+    c = SuperTwisting(4.7, 0.01, 1e-3)
+    for _ in range(50):
+        c.update(-0.04)
+    v = c.v
+    c.set_gains(k1=2.0)
+    assert (c.k1, c.k2, c.v) == (2.0, 0.01, v)
+    assert c.update(-0.04) == pytest.approx(v + 2.0 * 0.2, rel=1e-12)
+    c.set_gains(k2=0.5)
+    assert c.v == pytest.approx(v + 1e-5, rel=1e-12)
+    c.update(-0.04)
+    assert c.v == pytest.approx(v + 1e-5 + 1e-3 * 0.5, rel=1e-12)
+    i = SuperTwisting(4.7, 0.01, 1e-3, discretization="implicit")
+    i.set_gains(k1=1.0, k2=1e-3)  # the implicit form's precomputed h k1, h^2 k2 follow
+    i.v = 1e-9
+    assert i.update(1e-9) == pytest.approx(-9.99999999000002e-07, rel=1e-12)
+    for bad in ({"k1": -1.0}, {"k2": float("nan")}, {"k1": float("inf")}):
+        with pytest.raises(ValueError, match="STA gains must be finite and >= 0"):
+            c.set_gains(**bad)
+    assert (c.k1, c.k2) == (2.0, 0.5)
