@@ -351,10 +351,11 @@ class Link:
         self.view = memoryview(self.buf)
         self.tx = bytearray(300)
         self.txview = memoryview(self.tx)
-        # the reply shapes of the last SHAPES_KEPT requests sent on this line, a ring (RTU
-        # rotation: Request.shape); -1 is no shape
-        self.shapes = [-1] * self.SHAPES_KEPT
-        self.shapes_at = 0
+        # RTU rotation (Request.shape): the number of the send that last used each reply
+        # shape on this line; one entry per shape the line's requests can take, so it stops
+        # growing after the first sends
+        self.shape_used: dict[int, int] = {}
+        self.sends = 0
 
     @property
     def connected(self) -> bool:
@@ -386,32 +387,24 @@ class Link:
         pass
 
     DRAIN_READS_MAX = 64  # a peer that floods the line cannot hold the drain
-    SHAPES_KEPT = 64  # more than the rotation of every request of a cycle can use
 
     def choose_shape(self, req: Request) -> None:
         """Before a send: of the lengths ``req`` may ask for, the one whose reply shape was
         sent least recently on this line (never, or longest ago), then remember it. Any
         reply still to come from an earlier request then has another shape, unless it is
-        older than every other candidate's last use. Allocation-free: a ring of ints."""
-        shapes = self.shapes
-        kept = self.SHAPES_KEPT
-        at = self.shapes_at
+        older than every other candidate's last use."""
+        used = self.shape_used
         if req.rotate:
             best_extra = 0
-            best_age = -1
+            oldest = self.sends + 1
             for extra in range(req.rotate + 1):
-                shape = req.shape(extra)
-                age = kept  # not among the kept shapes: longer ago than any
-                for back in range(1, kept + 1):
-                    if shapes[(at - back) % kept] == shape:
-                        age = back
-                        break
-                if age > best_age:
-                    best_age = age
+                last = used.get(req.shape(extra), -1)  # -1: never sent
+                if last < oldest:
+                    oldest = last
                     best_extra = extra
             req.set_extra(best_extra)
-        shapes[at] = req.shape()
-        self.shapes_at = (at + 1) % kept
+        used[req.shape()] = self.sends
+        self.sends += 1
 
     def _drain(self) -> bool:
         """Throw away whatever arrived since the last exchange (a late answer, a duplicate,
