@@ -45,10 +45,12 @@ class DeviceClock:
     __slots__ = ("period_ns", "resync_ns", "pull_within_ns", "last_ns", "anchor_ns",
                  "counted", "too_fast", "_min_period_ns", "_jitter_ns")
 
-    def __init__(self, period_ns: int, resync_ns: int, pull_within_ns: int) -> None:
+    def __init__(self, period_ns: int, resync_ns: int, pull_within_ns: int | None = None
+                 ) -> None:
         self.period_ns = period_ns
         self.resync_ns = resync_ns
-        self.pull_within_ns = pull_within_ns
+        # the drivers give their stale limit; without one, the resync window
+        self.pull_within_ns = resync_ns if pull_within_ns is None else pull_within_ns
         self._min_period_ns = int(period_ns * (1.0 - RATE_TOLERANCE))
         self._jitter_ns = JITTER_PERIODS * period_ns
         self.too_fast = False
