@@ -49,8 +49,8 @@ class DeviceClock:
                  ) -> None:
         self.period_ns = period_ns
         self.resync_ns = resync_ns
-        # the drivers give their stale limit; without one, the resync window
-        self.pull_within_ns = resync_ns if pull_within_ns is None else pull_within_ns
+        # the drivers give their stale limit; without one a bounded stamp is always pulled
+        self.pull_within_ns = (1 << 62) if pull_within_ns is None else pull_within_ns
         self._min_period_ns = int(period_ns * (1.0 - RATE_TOLERANCE))
         self._jitter_ns = JITTER_PERIODS * period_ns
         self.too_fast = False
