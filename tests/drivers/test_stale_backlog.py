@@ -34,6 +34,9 @@ def _can_options(path: str) -> dict[str, Any]:
         "interface": "slcan", "channel": path, "bitrate": 500000, "rx": "poll",
         "node_id": NODE, "event_timer_ms": 1, "heartbeat_timeout_ms": 1000.0,
         "stale_after_ms": STALE_MS, "fault_after_ms": 20.0, "open_timeout_s": 2.0,
+        # at most 8 frames a cycle, inside a budget slcan's byte-by-byte parsing meets even
+        # on a loaded machine: the backlog drains over many cycles, and does drain
+        "rx_max_frames": 8, "rx_budget_us": 3000.0,
         "slcan": {"tty_baudrate": 1_000_000, "sleep_after_open_s": 0.0},
     }, "sensor")
 
@@ -58,9 +61,9 @@ def _held_to_true_age(sample: Any, index: int, taken: list[int]) -> None:
 
 def test_can_poll_backlog_after_a_500ms_stall_is_never_dated_fresh(
         slcan_node: SlcanNode) -> None:
-    """The issue's case: 500 ms without a read while the node streams at 1 kHz; slcan parses
-    a few frames per cycle (its recv reads byte by byte, inside rx_budget_us), so the backlog
-    drains over many cycles. Before: values 330-370 ms old came out OK with ages under 1 ms."""
+    """The issue's case: 500 ms without a read while the node streams at 1 kHz; the cycle
+    takes at most 8 frames (rx_max_frames), so the backlog drains over many cycles. Before:
+    values 330-370 ms old came out OK with ages under 1 ms."""
     with CanPositionSensor(_can_options(slcan_node.path), {}) as sensor:
         oks_before = 0
         for _ in range(100):
@@ -79,10 +82,10 @@ def test_can_poll_backlog_after_a_500ms_stall_is_never_dated_fresh(
             if s.status == OK:
                 _held_to_true_age(s, round(s.position_m * 1e6), slcan_node.taken)
             time.sleep(0.001)
-        assert statuses[0] != OK  # the first read after the stall sees only the backlog
+        # the first reads after the stall see only the backlog (500 frames, 8 a cycle)
+        assert OK not in statuses[:10], statuses[:10]
         assert OK in statuses  # and it recovers once the backlog is drained
         assert slcan_node.dropped == 0  # the whole backlog reached the driver
-        assert sensor.shared is not None and sensor.shared.rx_budget_hits > 0
 
 
 def _adc_options(path: str, **over: Any) -> dict[str, Any]:
