@@ -275,7 +275,10 @@ def run(cfg: dict[str, Any], *, record_path: str | Path | None = None, dry_run: 
         # Whatever happens from here on, the valve ends safe (registered last: runs first);
         # through the supervisor, so that a refusal is noted for the summary.
         stack.callback(supervisor.make_valve_safe)
-        if signal.getsignal(signal.SIGTERM) is not STOP:  # the CLI installs it at its start
+        # SIGINT and SIGTERM become operator stops (the CLI installs STOP at its start) unless
+        # the process running the loop handles SIGTERM itself: a test runner's SIGTERM is a
+        # cut suite (a timeout), not an operator stop to be judged by the cycles it ran.
+        if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:
             old_handlers = install_stop_handlers()
             stack.callback(lambda: [signal.signal(s, h) for s, h in old_handlers.items()])
         if loop_cfg["clock"] == "real":
