@@ -121,6 +121,19 @@ def test_latency_reports_percentiles_and_missed_cycles(cli):
     assert set(out["rt_status"]) == {"sched_fifo", "affinity", "mlockall", "gc",
                                      "cpu_dma_latency"}
     assert "available" in out["cyclictest"]
+    # The figure beside cyclictest's is the sleep's own wake-up (no spin), not the cycle
+    # start after the busy-wait; the spin run is reported beside it, with what it costs.
+    sleep, spin = out["sleep_only"], out["with_spin"]
+    assert sleep["spin_us"] == 0.0 and spin["spin_us"] == 150.0
+    assert w == sleep["wake_latency_us"] and out["cycle_start_jitter_us"] == spin[
+        "wake_latency_us"]
+    # every sleep-only wake is past its deadline (there is no spin to reach it exactly); a
+    # last wake past the run's end is a skip, not a cycle
+    assert sleep["cycles"] <= sleep["wakes_past_deadline"] <= sleep["cycles"] + 1
+    assert 0 <= out["wakes_past_deadline"] == spin["wakes_past_deadline"] <= spin["cycles"] + 1
+    assert out["spin_cpu_us_per_cycle"] == spin["cpu_us_per_cycle"] - sleep["cpu_us_per_cycle"]
+    if out["cyclictest"].get("p99"):
+        assert out["ratio_p99_sleep_to_cyclictest"] == w["p99"] / out["cyclictest"]["p99"]
 
 
 def test_structured_log_goes_to_stderr_not_stdout(cli, tmp_path: Path):

@@ -107,7 +107,8 @@ def dma_runs(seconds: float, repeats: int, tmp: Path, cpu: int = -1) -> dict[str
 
 def latency_runs(seconds: float, repeats: int) -> dict[str, Any]:
     """``ehss-rt latency`` with and without the request, and cyclictest (which holds it
-    itself), alternating, each ``seconds`` long at 1 kHz, SCHED_FIFO 80."""
+    itself), alternating, each ``seconds`` long at 1 kHz, SCHED_FIFO 80: the sleep's own
+    wake-up (its spin_us = 0 run, like for like with cyclictest's)."""
     ours: dict[str, list[float]] = {"held": [], "not_held": []}
     theirs: list[float] = []
     for _ in range(repeats):

@@ -152,6 +152,9 @@ class RealClock:
 
     def __init__(self, spin_ns: int) -> None:
         self.spin_ns = spin_ns
+        # Wake-ups that came at or after their deadline (the sleep overshot into it, or the
+        # cycle began late): the spin had nothing left to absorb there.
+        self.past_deadline = 0
         self._ts = _Timespec()
         self._ts_ref = ctypes.byref(self._ts)
 
@@ -171,6 +174,8 @@ class RealClock:
             while _clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, self._ts_ref, None) == EINTR:
                 pass
         now = time.monotonic_ns()
+        if now >= deadline_ns:
+            self.past_deadline += 1
         while now < deadline_ns:
             now = time.monotonic_ns()
         return now
