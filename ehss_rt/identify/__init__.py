@@ -170,12 +170,14 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         per_test[t.name] = {"nrmse": nrmse(t, s), "vaf_pct": vaf(t, s), "used": t.use,
                             "samples": t.n, "recording": t.source,
                             "p2_fraction": p2_of.get(id(t), p2_mean),
-                            "noise_m": t.noise_m}
+                            "noise_m": t.noise_m,
+                            "rms_m": float(np.sqrt(np.mean((s - t.position_m) ** 2)))}
     out_path = Path(out) if out else Path("runs") / (
         "identified-" + time.strftime("%Y%m%d-%H%M%S") + ".toml")
     out_path.parent.mkdir(parents=True, exist_ok=True)
     from ehss_rt.identify.report import (
         excitation_figures,
+        misfit,
         plant_file_text,
         plot_fit,
         today,
@@ -206,6 +208,7 @@ def identify_plant(cfg: dict[str, Any], *, schedule: str = "default",
         "plant_file": str(out_path),
         "parameters": params_out,
         "fit": per_test,
+        "held_out": misfit(per_test),
         "worst_pair": None if fr.worst_pair is None else {
             "a": fr.worst_pair[0], "b": fr.worst_pair[1], "correlation": fr.worst_pair[2]},
         "correlation": {"names": list(fr.names), "matrix": fr.correlation.tolist()},

@@ -15,6 +15,31 @@ from ehss_rt.identify.fit import FitResult, TestData
 from ehss_rt.plant.params import IDENTIFIED_MARK
 from ehss_rt.resources import config_path
 
+# A held-out test whose residual RMS exceeds its noise at rest by more than this is a misfit:
+# the model does not explain data it was not fitted to. The factor is the fit's own rule
+# for a residual that is more than noise (fit.py's second pass reweights a test whose
+# residual scale exceeds twice its noise); a correct model's held-out residual is its noise
+# (ratio 1; the RMS of n white samples scatters by 1/sqrt(2n), 2 % for 1000 samples) plus
+# what the parameters' standard errors move.
+MISFIT_RATIO = 2.0
+
+
+def misfit(per_test: dict[str, dict]) -> dict[str, object]:
+    """The held-out verdict from each test's ``used``, ``rms_m`` (residual RMS) and
+    ``noise_m`` (its noise at rest): flagged when the worst held-out residual is more than
+    MISFIT_RATIO times its noise."""
+    held = {n: f["rms_m"] / f["noise_m"] for n, f in per_test.items() if f["used"] == "holdout"}
+    if not held:
+        return {"misfit": None, "why": "no test held out: the fit was not checked"}
+    worst = max(held, key=held.__getitem__)
+    flagged = held[worst] > MISFIT_RATIO
+    return {"misfit": flagged, "worst_test": worst, "worst_residual_to_noise": held[worst],
+            "threshold": MISFIT_RATIO, "residual_to_noise": held,
+            "why": (f"held-out {worst}: residual {held[worst]:.1f}x its noise at rest (more "
+                    f"than {MISFIT_RATIO:g}x): the model lacks something the plant has"
+                    if flagged else "every held-out test within its noise")}
+
+
 _LINE = re.compile(r"^(?P<key>[A-Za-z_][A-Za-z0-9_]*)\s*=\s*(?P<value>[^#]*?)\s*"
                    r"(?:#\s*(?P<comment>.*))?$")
 _UNIT = re.compile(r"^\[(?P<unit>[^\]]*)\]\s*(?P<rest>.*)$")
