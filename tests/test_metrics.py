@@ -27,14 +27,20 @@ def test_first_order_step() -> None:
     assert m["settled"] is True
     # 2 % band: exp(-t) <= 0.02 -> t = ln 50 = 3.912; first sample at or after it
     expected = np.ceil(np.log(50.0) / DT - 1e-9) * DT
-    assert m["settling_time_s"] == pytest.approx(expected, abs=DT + 1e-12)
+    assert m["settling_time_s"] == pytest.approx(expected, abs=1e-12)
     assert m["overshoot_pct"] == 0.0
     # mean |e| over the last 10 % (t in [9, 10))
     assert m["steady_state_error_m"] == pytest.approx(np.mean(0.1 * np.exp(-t[-100:])), rel=1e-12)
     assert m["u_inf"] == 1.0
     assert m["u_l2_sum"] == pytest.approx(sqrt(np.sum(u**2)))
-    assert m["u_l2_int"] == pytest.approx(sqrt(0.5), rel=0.01)  # int_0^inf e^(-2t) dt = 1/2
-    assert m["e_l1_int"] == pytest.approx(0.1, rel=0.01)  # int 0.1 e^(-t) dt
+    # The "int" norms are sums times dt over the samples t_k = k DT, k < N: geometric series,
+    # in closed form (the integrals int_0^inf they approximate, 1/2 and 0.1, are 0.5 % off
+    # at DT = 0.01, which a 1 % tolerance could not tell from a wrong dt)
+    n = t.size
+    assert m["u_l2_int"] == pytest.approx(
+        sqrt(DT * (1.0 - np.exp(-2.0 * DT * n)) / (1.0 - np.exp(-2.0 * DT))), rel=1e-12)
+    assert m["e_l1_int"] == pytest.approx(
+        0.1 * DT * (1.0 - np.exp(-DT * n)) / (1.0 - np.exp(-DT)), rel=1e-12)
     assert m["e_l1_sum"] == pytest.approx(m["e_l1_int"] / DT)
     assert m["u_total_variation"] == pytest.approx(1.0 - u[-1], rel=1e-9)  # monotone
     json.dumps(m)
