@@ -148,4 +148,6 @@ def test_b0_of_a_fast_plant_is_not_cut_by_the_end_stop():
 
     fast = {"model": "interval", "a": {"a7": 3.16e9}}
     reference = identify_input_gain({**fast, "initial_position_m": 0.15})
-    assert identify_input_gain(fast) == pytest.approx(reference, rel=0.02)
+    # Eq. 23 does not depend on the position between the stops: the two agree to 4.3e-6
+    # relative (measured 2026-12-18); a leg cut at the stop loses several per cent
+    assert identify_input_gain(fast) == pytest.approx(reference, rel=1e-4)
