@@ -102,7 +102,7 @@ def test_sta_settles(runs: dict[str, Any], full_sta_reference: dict[str, Any]) -
         ref = full_sta_reference
         assert ref["settling_time_s"] is not None
         # Measured 2026-12-18: the same settling sample (20.256 s) and ||e||_1 within 2.0e-12
-        # relative; 1e-9 keeps a margin of 500 below the reference's own rtol of 1e-8. The
+        # relative; 1e-9 is 500x that and still below the reference's own rtol (1e-8). The
         # settling time on the same 1 kHz cycle (half a period).
         assert m["settling_time_s"] == pytest.approx(ref["settling_time_s"], abs=0.5e-3)
         assert m["e_l1_sum"] == pytest.approx(ref["e_l1_sum"], rel=1e-9)
