@@ -2,7 +2,8 @@
 
 Each model is three short templates in plain Python -- the valve input (front end, dead
 band), the right-hand side (the paper's equations and the options) and the hard stops --
-over named constants and states. From them, at import, come:
+over named constants and states. From them come (compiled the first time a plant with that
+set of options is built, then cached):
 
 * the scalar RK4 step of :class:`~ehss_rt.plant.full.FullPlant` and
   :class:`~ehss_rt.plant.interval.IntervalPlant`: the four stages unrolled on plain floats,
@@ -22,6 +23,7 @@ and sees it in the scalar step, in ``derivatives()`` and in the batch). Template
 from __future__ import annotations
 
 import ast
+import copy
 import math
 import textwrap
 from collections.abc import Callable
@@ -165,8 +167,6 @@ class _Rename(ast.NodeTransformer):
 
 
 def _rename(body: list[ast.stmt], names: dict[str, str]) -> list[ast.stmt]:
-    import copy
-
     return [_Rename(names).visit(copy.deepcopy(s)) for s in body]
 
 
