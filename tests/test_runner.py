@@ -146,7 +146,7 @@ def test_a_failure_inside_the_loop_still_deactivates(tmp_path: Path):
     assert plant[0].command_v == 0.0 and not plant[0].enabled
     _same(_held(), before)
     # What was recorded before the failure is kept: 100 rows of 8-byte columns after the
-    # header (the format in the README: two text lines, then the data at data_offset).
+    # header (the format in docs/recording.md: two text lines, then the data at data_offset).
     with open(tmp_path / "r.ehrec", "rb") as f:
         f.readline()
         import json
