@@ -22,7 +22,7 @@ from ehss_rt.runner import Run, RunOptions, run
 
 
 def _held() -> dict[str, object]:
-    """What this process holds: descriptors (by target), children, shared-memory blocks,
+    """What this process holds: descriptors (by target), children, mapped shared memory,
     the SIGTERM handler, the collector's state. Before 3.13 the first shared-memory block
     starts multiprocessing's resource tracker (a child and a pipe held for the life of the
     process): it is started first, so that it is part of every baseline."""
@@ -40,7 +40,10 @@ def _held() -> dict[str, object]:
             kids |= set(Path(f"/proc/self/task/{task}/children").read_text().split())
         except OSError:
             pass
-    return {"fds": fds, "children": kids, "shm": set(os.listdir("/dev/shm")),
+    # Shared memory this process maps (/dev/shm itself is shared with every other process).
+    shm = {line.split(None, 5)[-1] for line in Path("/proc/self/maps").read_text().splitlines()
+           if "/dev/shm/" in line}
+    return {"fds": fds, "children": kids, "shm": shm,
             "sigterm": signal.getsignal(signal.SIGTERM), "gc": (gc.isenabled(),
                                                                  gc.get_freeze_count())}
 
