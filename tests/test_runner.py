@@ -22,7 +22,7 @@ from ehss_rt.runner import Run, RunOptions, run
 
 
 def _held() -> dict[str, object]:
-    """What this process holds: descriptors (by target), children, shared-memory blocks,
+    """What this process holds: descriptors (by target), children, mapped shared memory,
     the SIGTERM handler, the collector's state. Before 3.13 the first shared-memory block
     starts multiprocessing's resource tracker (a child and a pipe held for the life of the
     process): it is started first, so that it is part of every baseline."""
@@ -40,7 +40,10 @@ def _held() -> dict[str, object]:
             kids |= set(Path(f"/proc/self/task/{task}/children").read_text().split())
         except OSError:
             pass
-    return {"fds": fds, "children": kids, "shm": set(os.listdir("/dev/shm")),
+    # Shared memory this process maps (/dev/shm itself is shared with every other process).
+    shm = {line.split(None, 5)[-1] for line in Path("/proc/self/maps").read_text().splitlines()
+           if "/dev/shm/" in line}
+    return {"fds": fds, "children": kids, "shm": shm,
             "sigterm": signal.getsignal(signal.SIGTERM), "gc": (gc.isenabled(),
                                                                  gc.get_freeze_count())}
 
@@ -146,7 +149,7 @@ def test_a_failure_inside_the_loop_still_deactivates(tmp_path: Path):
     assert plant[0].command_v == 0.0 and not plant[0].enabled
     _same(_held(), before)
     # What was recorded before the failure is kept: 100 rows of 8-byte columns after the
-    # header (the format in the README: two text lines, then the data at data_offset).
+    # header (the format in docs/recording.md: two text lines, then the data at data_offset).
     with open(tmp_path / "r.ehrec", "rb") as f:
         f.readline()
         import json
