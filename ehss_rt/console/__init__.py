@@ -113,6 +113,9 @@ def make_options(console: str | None, stream: str | None, token_file: str | None
     opts.allow_hosts = [h.strip().strip("[]").lower().rstrip(".") for h in allow_hosts or []]
     given = (_read_token_file(token_file) if token_file is not None
              else os.environ.get(TOKEN_ENV, ""))
+    # Out of this process's environment once read: a child started by anything but
+    # ehss_rt.core.sidecar (multiprocessing's resource tracker, for one) would inherit it.
+    os.environ.pop(TOKEN_ENV, None)
     if given:
         name, sep, secret = given.partition(":")
         if not sep:

@@ -37,6 +37,17 @@ def _children(pid: int) -> dict[int, bytes]:
     return out
 
 
+def _descendants(pid: int) -> dict[int, bytes]:
+    """Every process below ``pid`` (children, their children, ...) and its cmdline."""
+    out: dict[int, bytes] = {}
+    todo = [pid]
+    while todo:
+        for child, cmdline in _children(todo.pop()).items():
+            out[child] = cmdline
+            todo.append(child)
+    return out
+
+
 def test_the_secret_reaches_the_console_and_no_other_process(tmp_path):
     env = {**os.environ, "EHSS_RT_CONSOLE_TOKEN": "keeper:" + SECRET.decode()}
     proc = subprocess.Popen(
@@ -80,6 +91,15 @@ def test_the_secret_reaches_the_console_and_no_other_process(tmp_path):
                 environ = f.read()
             assert SECRET not in environ, kind
             assert b"EHSS_RT_CONSOLE_TOKEN=" not in environ, kind
+        # not only the side processes named above: any process the run started (Python's
+        # own helpers too, e.g. multiprocessing's resource tracker) starts without it
+        for pid, cmdline in _descendants(proc.pid).items():
+            try:
+                with open(f"/proc/{pid}/environ", "rb") as f:
+                    environ = f.read()
+            except OSError:
+                continue  # it ended meanwhile
+            assert SECRET not in environ and SECRET not in cmdline, cmdline[:120]
         status, body = raw_request(url, "POST", "/api/params", [
             (b"Authorization", b"Bearer " + SECRET), (b"Content-Type", b"application/json")],
             b'{"controller.sta.k1": 4.8}')
