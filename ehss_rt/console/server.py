@@ -45,6 +45,7 @@ from ehss_rt.core.mailbox import (
     REFUSED_INVALID,
     REFUSED_LIMITS,
     REFUSED_LOOSEN,
+    REFUSED_NO_BASE,
     REFUSED_STATE,
     REFUSED_TARGET,
     MailboxClient,
@@ -414,7 +415,7 @@ class Console:
         elif status == REFUSED_LIMITS:
             why = f"{why} ({ack['asked']!r} >= {ack['live']!r} m)"
         log.warning("console.refused_by_loop", cycle=ack["cycle"], reason=why, who=who)
-        code = 409 if status in (REFUSED_STATE, REFUSED_AUDIT) else 400
+        code = 409 if status in (REFUSED_STATE, REFUSED_AUDIT, REFUSED_NO_BASE) else 400
         return code, {"error": f"refused by the loop: {why}", "refused_cycle": ack["cycle"]}
 
     async def _change(self, changes: Any, who: str) -> web.Response:

@@ -34,7 +34,14 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ehss_rt.config import REFERENCE, SAFETY
-from ehss_rt.core.mailbox import APPLIED, REFUSED_LIMITS, REFUSED_TARGET, Binding, Judge
+from ehss_rt.core.mailbox import (
+    APPLIED,
+    REFUSED_LIMITS,
+    REFUSED_NO_BASE,
+    REFUSED_TARGET,
+    Binding,
+    Judge,
+)
 
 # tighten: "down" = may only decrease while live, "up" = may only increase.
 
@@ -221,8 +228,10 @@ def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> tuple[Judg
     reference's levels stay inside them. Returns the judge and the bit mask of the tunables
     whose change it needs to see (the others, the gains, cannot break these rules).
     Before the valve is enabled a relative reference has no base yet (it becomes the
-    position at enable, which the supervisor requires inside the limits): its levels are
-    checked from the first change after enable on."""
+    position at enable, anywhere inside the limits): no level can be checked, so a change
+    of the reference or of the position limits is refused until then (the gains are not
+    concerned). A change judged in the cycle of the enable is refused too: the base is set
+    at that cycle's end."""
     at = {t.name: j for j, t in enumerate(tunables)}
     lo_j, hi_j = at["safety.position_min_m"], at["safety.position_max_m"]
     offset_j = at["reference.offset_m"]
@@ -241,7 +250,9 @@ def make_judge(tunables: list[Tunable], reference: Any, loop: Any) -> tuple[Judg
         base = reference.base_m
         if not math.isfinite(base):
             if loop.relative_reference:
-                return _OK
+                bits = touched & watched
+                first = (bits & -bits).bit_length() - 1  # the first watched tunable changed
+                return REFUSED_NO_BASE, first, proposed[first], math.nan
             base = 0.0  # what the enable will set
         low, high = reference_span(
             reference, base, proposed[offset_j],

@@ -83,6 +83,7 @@ REFUSED_LOOSEN = 4  # a limit would loosen against the value the loop uses now
 REFUSED_LIMITS = 5  # safety.position_min_m would not stay below safety.position_max_m
 REFUSED_TARGET = 6  # a reference target would lie outside the position limits
 REFUSED_AUDIT = 7  # the recording's event ring has no room to audit it
+REFUSED_NO_BASE = 8  # a relative reference has no base before enable: its levels are unknown
 # Why, in words: the audit's reason and the console's message both start from these.
 REFUSALS = {
     REFUSED_STATE: "the loop is tripped, stopping or done",
@@ -92,6 +93,9 @@ REFUSALS = {
     REFUSED_LIMITS: "safety.position_min_m must stay below safety.position_max_m",
     REFUSED_TARGET: "the reference's target would lie outside the position limits",
     REFUSED_AUDIT: "the recording's event ring is full (the writer is behind); try again",
+    REFUSED_NO_BASE: "the reference is taken from the position at enable, so its levels are "
+                     "not known before: change the reference and the position limits once the "
+                     "valve is enabled",
 }
 _REASONS = {status: text.encode() for status, text in REFUSALS.items()}
 _STATE_BYTES = tuple(name.encode() for name in STATE_NAMES)

@@ -136,3 +136,31 @@ def test_a_reference_target_beyond_the_live_limits_is_refused(live_run):
     summary = run.finish()
     assert summary.get("trip") in (None, {}), summary
     assert [new for _, new in _applied(run, "reference.amplitude_m")] == [0.01]
+
+
+def test_a_reference_change_before_enable_cannot_slip_past_the_limits(live_run):
+    """Before the valve is enabled a relative reference has no base: it becomes the position
+    at enable. The supervisor waits 1000 healthy samples (5 s at 200 Hz) before it enables;
+    a step amplitude of 0.3 m sent meanwhile would put the target 0.3 m above a base that
+    is itself inside [0.005, 0.295] m, beyond the high limit whatever the base. The loop
+    cannot judge a target it cannot know yet: nothing touching the reference or the
+    position limits is applied before enable (409), and the run never trips."""
+    run = live_run(clock="real", rate_hz=200.0, duration_s=60.0,
+                   extra=["--set", "safety.startup_healthy_cycles=1000"])
+    state = _get(run.url, "/api/status")
+    assert state["state"] == "starting", state
+    answers = [_post(run.url, {"reference.amplitude_m": 0.3}),
+               _post(run.url, {"safety.position_max_m": 0.2})]
+    assert _get(run.url, "/api/status")["state"] == "starting"  # all answered before enable
+    for status, body in answers:
+        assert status == 409 and "enable" in body["error"], answers
+    run.wait_for(lambda s: s["state"] == "running", what="running")
+    status, body = _post(run.url, {"reference.amplitude_m": 0.3})  # judged now: the base is set
+    assert status == 400 and "safety.position_max_m" in body["error"], body
+    params = _get(run.url, "/api/params")["params"]
+    assert params["reference.amplitude_m"]["value"] == 0.1
+    assert params["safety.position_max_m"]["value"] == 0.295
+    summary = run.finish()
+    assert summary.get("trip") in (None, {}), summary
+    assert _applied(run, "reference.amplitude_m") == []
+    assert _applied(run, "safety.position_max_m") == []
