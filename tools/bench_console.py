@@ -25,12 +25,23 @@ medians over 40 changes of one value (``controller.sta.k1``) and 40 of every tun
 worst of the five cycles' medians (the old release did all
 of it in one cycle, so its figure is that cycle's).
 
-``--parts storm``: one run of quiet, storm, quiet (``--seconds`` each after the warm-up); in
-the storm 4 client threads post valid gain changes back to back as fast as the console takes
-them (hundreds a second). Each request goes out from its own loopback source address
-(127.0.0.2..), so the console's per-address write limit of 5/s does not throttle the storm;
-all send one ``X-Console-Client`` (one operator). Figure: TET p99 in the storm over TET p99
-in the quiet windows of the same run (goal <= 1.1x), and the changes applied per second.
+``--parts storm``: runs of quiet, storm, quiet (``--seconds`` each after the warm-up), two
+kinds. **Through the mailbox** (``mailbox``): the console's HTTP surface now limits writes
+per operator token (5 a second, burst 10), so no honest set of HTTP clients can make the
+loop take hundreds of changes a second any more (the previous release's storm gave each
+request its own 127.0.x.x address to get past a per-address limit, which no longer exists).
+To load the loop's side of the hand-over as hard as it can be loaded, 4 storm clients are
+forked from the loop's process after its set-up (the mailbox block is inherited; its name is
+gone once the console has mapped it) and post valid gain changes straight into the mailbox,
+one in flight at a time as the console keeps it, each waiting for its ack (1 ms polls, as
+the console's): hundreds a second, judged, applied, published, audited and acknowledged by
+the loop like any other. The forked clients drop real-time scheduling and leave the loop's
+CPU, as every side process does. **Through HTTP** (``http``): 4 client threads post the same
+valid changes to ``POST /api/params`` with the token as fast as the console answers: the
+operator's write budget lets 5 a second through, the rest get 429 (counted); this measures
+what a flood of authenticated writes costs the loop, not the loop's change path. Figures:
+TET p99 in the storm over TET p99 in the quiet windows of the same run (goal <= 1.1x), and
+the changes applied per second.
 
 Prints one JSON object. On a shared VM the figures are noisy: compare ratios from one run.
 """
@@ -38,6 +49,7 @@ Prints one JSON object. On a shared VM the figures are noisy: compare ratios fro
 from __future__ import annotations
 
 import argparse
+import contextlib
 import http.client
 import itertools
 import json
@@ -264,26 +276,40 @@ def change_run(tmp: Path, i: int, rate: float, n_changes: int) -> dict[str, Any]
     return out
 
 
-def storm_run(tmp: Path, i: int, rate: float, seconds: float, clients: int = 4
-              ) -> dict[str, Any]:
+def _storm_window(header: dict[str, Any], data: np.ndarray, rate: float, t0: float,
+                  applied: list[int], refused: dict[Any, int]) -> dict[str, Any]:
+    cycle = column(data, header, "cycle")
+    tet = column(data, header, "tet_us")
+    first, last = min(applied), max(applied)
+    in_storm = (cycle >= first) & (cycle <= last)
+    quiet = ((cycle >= t0 * rate) & (cycle < first)) | (cycle > last)
+    storm_s = (last - first) / rate
+    return {"storm_tet_p99_us": float(np.percentile(tet[in_storm], 99)),
+            "quiet_tet_p99_us": float(np.percentile(tet[quiet], 99)),
+            "storm_tet_p50_us": float(np.percentile(tet[in_storm], 50)),
+            "quiet_tet_p50_us": float(np.percentile(tet[quiet], 50)),
+            "changes_per_s": len(applied) / storm_s if storm_s > 0 else None,
+            "changes": len(applied), "refused": refused}
+
+
+def storm_run_http(tmp: Path, i: int, rate: float, seconds: float, clients: int = 4
+                   ) -> dict[str, Any]:
     proc, url, rec = _live_run(tmp, i, WARMUP_S + 3 * seconds + 30.0, rate)
     applied: list[int] = []
-    refused: dict[int, int] = {}
+    refused: dict[Any, int] = {}
     try:
         _wait_running(url, WARMUP_S)
         with urllib.request.urlopen(url + "/api/status", timeout=30) as r:
             t0 = json.loads(r.read())["t_s"]
         time.sleep(seconds)  # quiet
         stop = time.monotonic() + seconds
-        counter = itertools.count()
 
         def client(c: int) -> None:
             for n in itertools.count():
                 if time.monotonic() >= stop:
                     return
-                source = f"127.0.{1 + c}.{2 + next(counter) % 250}"
                 status, ack = _post_from(url, {"controller.sta.k1": 4.6 + 0.01 * (n % 20)},
-                                         source)
+                                         "127.0.0.1")
                 if status == 200:
                     applied.append(ack["applied_cycle"])
                 else:
@@ -297,18 +323,86 @@ def storm_run(tmp: Path, i: int, rate: float, seconds: float, clients: int = 4
         time.sleep(seconds)  # quiet again
     finally:
         header, data = _finish(proc, rec)
-    cycle = column(data, header, "cycle")
-    tet = column(data, header, "tet_us")
-    first, last = min(applied), max(applied)
-    in_storm = (cycle >= first) & (cycle <= last)
-    quiet = ((cycle >= t0 * rate) & (cycle < first)) | (cycle > last)
-    storm_s = (last - first) / rate
-    return {"storm_tet_p99_us": float(np.percentile(tet[in_storm], 99)),
-            "quiet_tet_p99_us": float(np.percentile(tet[quiet], 99)),
-            "storm_tet_p50_us": float(np.percentile(tet[in_storm], 50)),
-            "quiet_tet_p50_us": float(np.percentile(tet[quiet], 50)),
-            "changes_per_s": len(applied) / storm_s if storm_s > 0 else None,
-            "changes": len(applied), "refused": refused}
+    return _storm_window(header, data, rate, t0, applied, refused)
+
+
+def _storm_client(buf: memoryview, lock: Any, index: int, c: int, start_at: float,
+                  stop_at: float) -> None:
+    """One forked storm client: valid k1 changes straight into the mailbox, one in flight."""
+    from ehss_rt.core.mailbox import MailboxClient
+    from ehss_rt.core.sidecar import loop_cpu_of_this_process, side_cpus
+
+    with contextlib.suppress(OSError):  # never real-time, never on the loop's CPU
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    cpus = side_cpus(loop_cpu_of_this_process())
+    if cpus:
+        os.sched_setaffinity(0, cpus)
+    # the console's end of the mailbox on the block inherited through fork (its name is
+    # gone once the console has mapped it): MailboxClient without its attach
+    client = MailboxClient.__new__(MailboxClient)
+    client.buf = buf
+    time.sleep(max(0.0, start_at - time.monotonic()))
+    n = 0
+    while time.monotonic() < stop_at:
+        with lock:
+            while client.busy() and time.monotonic() < stop_at + 5.0:
+                time.sleep(0.001)
+            seq = client.submit([(index, 4.6 + 0.01 * (n % 20))], f"storm{c}@fork")
+            while client.ack_seq() != seq and time.monotonic() < stop_at + 5.0:
+                time.sleep(0.001)
+        n += 1
+
+
+def storm_child(spec: dict[str, Any]) -> int:
+    """``--storm-child``: the loop's process of a mailbox storm (see the module's doc)."""
+    import multiprocessing
+
+    from ehss_rt.config import load_config
+    from ehss_rt.console import make_options
+    from ehss_rt.runner import Run, RunOptions
+
+    rate, seconds, clients = spec["rate"], spec["seconds"], spec["clients"]
+    cfg = load_config(None, [f"loop.rate_hz={rate}", f"loop.duration_s={WARMUP_S + 3 * seconds}",
+                             "loop.overrun_max_total=1000000",
+                             "loop.overrun_max_consecutive=100000"])
+    stages = Run.configure(cfg, RunOptions(record_path=spec["record"],
+                                           console=make_options("127.0.0.1:0", None)))
+    stages.activate()
+    box = stages.live.mailbox
+    index = [b.name for b in box.bindings].index("controller.sta.k1")
+    lock = multiprocessing.get_context("fork").Lock()  # one request in flight
+    start_at = time.monotonic() + WARMUP_S + seconds
+    kids = []
+    for c in range(clients):
+        pid = os.fork()
+        if pid == 0:
+            try:
+                _storm_client(box.buf, lock, index, c, start_at, start_at + seconds)
+            finally:
+                os._exit(0)
+        kids.append(pid)
+    try:
+        stages.execute()
+    finally:
+        stages.deactivate()
+        for pid in kids:
+            os.waitpid(pid, 0)
+    return 0
+
+
+def storm_run_mailbox(tmp: Path, i: int, rate: float, seconds: float, clients: int = 4
+                      ) -> dict[str, Any]:
+    rec = tmp / f"run{i}.ehrec"
+    spec = {"rate": rate, "seconds": seconds, "clients": clients, "record": str(rec)}
+    subprocess.run([sys.executable, __file__, "--storm-child", json.dumps(spec)], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=300)
+    header, data = read_recording(rec)
+    events = [json.loads(line) for line in
+              rec.with_name(rec.name + ".events").read_text().splitlines() if line.strip()]
+    applied = [e["cycle"] for e in events if e["kind"] == "param"
+               and e["who"].startswith("storm")]
+    refused = {"loop": sum(e["kind"] == "param_refused" for e in events)}
+    return _storm_window(header, data, rate, WARMUP_S, applied, refused)
 
 
 def _spread(values: list[float]) -> dict[str, Any]:
@@ -334,10 +428,11 @@ def changes_main(a: argparse.Namespace, parts: set[str]) -> dict[str, Any]:
                         "worst_cycle_median": max(medians), "sum_of_medians": sum(medians),
                         "judge_apply_publish_audit_ack": per_cycle}
         if "storm" in parts:
-            runs = [storm_run(Path(tmp), 100 + r, a.rate, a.seconds) for r in range(a.repeats)]
-            ratios = [r["storm_tet_p99_us"] / r["quiet_tet_p99_us"] for r in runs]
-            result["storm"] = {"tet_p99_ratio_median": statistics.median(ratios),
-                               "ratios": ratios, "runs": runs}
+            for kind, storm in (("mailbox", storm_run_mailbox), ("http", storm_run_http)):
+                runs = [storm(Path(tmp), 100 + r, a.rate, a.seconds) for r in range(a.repeats)]
+                ratios = [r["storm_tet_p99_us"] / r["quiet_tet_p99_us"] for r in runs]
+                result[f"storm_{kind}"] = {"tet_p99_ratio_median": statistics.median(ratios),
+                                           "ratios": ratios, "runs": runs}
     return result
 
 
@@ -348,7 +443,10 @@ def main() -> int:
     p.add_argument("--rate", type=float, default=1000.0)
     p.add_argument("--screenshot", metavar="PNG", help="save the page of the last run")
     p.add_argument("--parts", default="browser", help="browser, change, storm (comma list)")
+    p.add_argument("--storm-child", metavar="JSON", help=argparse.SUPPRESS)
     a = p.parse_args()
+    if a.storm_child:
+        return storm_child(json.loads(a.storm_child))
     parts = set(a.parts.split(","))
     if parts & {"change", "storm"}:
         print(json.dumps(changes_main(a, parts), indent=2))
