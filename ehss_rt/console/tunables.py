@@ -198,7 +198,8 @@ def bind(tunables: list[Tunable], controller: Any, reference: Any, supervisor: A
     out = []
     for t in tunables:
         get, put = _accessors(t.name, controller, reference, supervisor, loop)
-        out.append(Binding(t.name, t.min, t.max, get, put, _TIGHTEN[t.tighten]))
+        out.append(Binding(t.name, t.min, t.max, get, put, _TIGHTEN[t.tighten],
+                           t.min_exclusive))
     return out
 
 

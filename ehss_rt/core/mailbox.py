@@ -114,7 +114,8 @@ Judge = Callable[[list[float], int], tuple[int, int, float, float]]
 @dataclass
 class Binding:
     """One tunable as the loop process sees it: how to read and write the live value.
-    ``tighten``: -1 = may only decrease while live, +1 = may only increase, 0 = either."""
+    ``tighten``: -1 = may only decrease while live, +1 = may only increase, 0 = either;
+    ``lo_open``: ``lo`` itself is outside the range (a command limit of 0 V is none)."""
 
     name: str
     lo: float
@@ -122,6 +123,7 @@ class Binding:
     get: Callable[[], float]
     set: Callable[[float, float], None]  # (value, the cycle's t_s)
     tighten: int = 0
+    lo_open: bool = False
     name_bytes: bytes = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -199,7 +201,7 @@ class Mailbox:
             raise ValueError(f"at most {MAX_ENTRIES} tunables")
         self.bindings = list(bindings)
         # what the cycle needs of each binding, in one tuple (one lookup, not five)
-        self.specs = [(b.lo, b.hi, b.tighten, b.get, b.set) for b in self.bindings]
+        self.specs = [(b.lo, b.hi, b.tighten, b.get, b.set, b.lo_open) for b in self.bindings]
         self.names = [b.name_bytes for b in self.bindings]
         self.supervisor = supervisor
         self.judge = judge
@@ -320,9 +322,9 @@ class Mailbox:
             j = int(index) if 0.0 <= index < len(specs) else -1  # NaN compares false
             if j < 0:
                 return self._refuse(REFUSED_INVALID, NO_INDEX, index, math.nan)
-            lo, hi, tighten, get, _ = specs[j]
+            lo, hi, tighten, get, _, lo_open = specs[j]
             now = get()  # what the loop uses now, not what anybody cached
-            if not lo <= value <= hi:  # also false for NaN
+            if not lo <= value <= hi or (lo_open and value == lo):  # also false for NaN
                 return self._refuse(REFUSED_INVALID, j, value, now)
             if (tighten < 0 and value > now) or (tighten > 0 and value < now):
                 return self._refuse(REFUSED_LOOSEN, j, value, now)

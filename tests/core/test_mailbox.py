@@ -170,3 +170,30 @@ def test_another_architecture_is_refused_with_one_line(monkeypatch, tmp_path, ca
         assert not path.exists()
     monkeypatch.setattr(recorder_writer, "machine", lambda: "x86_64")
     Mailbox([], Sup()).close()
+
+
+def test_the_loop_keeps_an_open_lower_bound_open(tmp_path):
+    """``safety.u_max_v`` and ``safety.velocity_max_mps`` live in (0, configured]: a command
+    limit of 0 V, or -0.0, is not a limit the docs allow (docs/console.md), whatever a
+    client sends. The block is written by hand from the layout in the mailbox's docstring
+    (req_n at byte 8, who_len at 16, entries (index, value) float64 pairs at 64, the request
+    byte last), as a console that checked nothing would; the loop refuses each (status 3,
+    out of its range) and keeps 8 V; 0.5 V inside the range is taken."""
+    values = {"safety.u_max_v": 8.0}
+    binding = Binding("safety.u_max_v", 0.0, 10.0, lambda: values["safety.u_max_v"],
+                      lambda v, t: values.__setitem__("safety.u_max_v", v), -1, lo_open=True)
+    box = Mailbox([binding], Sup())
+    rec = Recorder(tmp_path / "r.ehrec", ["t_s"], {}, rate_hz=100.0).open()
+    box.audit = rec.audit
+    try:
+        for n, (asked, status) in enumerate(((0.0, 3), (-0.0, 3), (0.5, 1)), start=1):
+            struct.pack_into("=Q", box.buf, 8, 1)
+            struct.pack_into("=Q", box.buf, 16, 0)
+            struct.pack_into("=dd", box.buf, 64, 0.0, asked)
+            box.buf[0] = n
+            serve(box, 10 * n, RUNNING)
+            assert _ack(box) == (n, status), asked
+        assert values["safety.u_max_v"] == 0.5
+    finally:
+        rec.close()
+        box.close()
