@@ -83,6 +83,7 @@ REFUSED_LOOSEN = 4  # a limit would loosen against the value the loop uses now
 REFUSED_LIMITS = 5  # safety.position_min_m would not stay below safety.position_max_m
 REFUSED_TARGET = 6  # a reference target would lie outside the position limits
 REFUSED_AUDIT = 7  # the recording's event ring has no room to audit it
+REFUSED_NO_BASE = 8  # a relative reference has no base before enable: its levels are unknown
 # Why, in words: the audit's reason and the console's message both start from these.
 REFUSALS = {
     REFUSED_STATE: "the loop is tripped, stopping or done",
@@ -92,6 +93,9 @@ REFUSALS = {
     REFUSED_LIMITS: "safety.position_min_m must stay below safety.position_max_m",
     REFUSED_TARGET: "the reference's target would lie outside the position limits",
     REFUSED_AUDIT: "the recording's event ring is full (the writer is behind); try again",
+    REFUSED_NO_BASE: "the reference is taken from the position at enable, so its levels are "
+                     "not known before: change the reference and the position limits once the "
+                     "valve is enabled",
 }
 _REASONS = {status: text.encode() for status, text in REFUSALS.items()}
 _STATE_BYTES = tuple(name.encode() for name in STATE_NAMES)
@@ -110,7 +114,8 @@ Judge = Callable[[list[float], int], tuple[int, int, float, float]]
 @dataclass
 class Binding:
     """One tunable as the loop process sees it: how to read and write the live value.
-    ``tighten``: -1 = may only decrease while live, +1 = may only increase, 0 = either."""
+    ``tighten``: -1 = may only decrease while live, +1 = may only increase, 0 = either;
+    ``lo_open``: ``lo`` itself is outside the range (a command limit of 0 V is none)."""
 
     name: str
     lo: float
@@ -118,6 +123,7 @@ class Binding:
     get: Callable[[], float]
     set: Callable[[float, float], None]  # (value, the cycle's t_s)
     tighten: int = 0
+    lo_open: bool = False
     name_bytes: bytes = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -195,7 +201,7 @@ class Mailbox:
             raise ValueError(f"at most {MAX_ENTRIES} tunables")
         self.bindings = list(bindings)
         # what the cycle needs of each binding, in one tuple (one lookup, not five)
-        self.specs = [(b.lo, b.hi, b.tighten, b.get, b.set) for b in self.bindings]
+        self.specs = [(b.lo, b.hi, b.tighten, b.get, b.set, b.lo_open) for b in self.bindings]
         self.names = [b.name_bytes for b in self.bindings]
         self.supervisor = supervisor
         self.judge = judge
@@ -316,9 +322,9 @@ class Mailbox:
             j = int(index) if 0.0 <= index < len(specs) else -1  # NaN compares false
             if j < 0:
                 return self._refuse(REFUSED_INVALID, NO_INDEX, index, math.nan)
-            lo, hi, tighten, get, _ = specs[j]
+            lo, hi, tighten, get, _, lo_open = specs[j]
             now = get()  # what the loop uses now, not what anybody cached
-            if not lo <= value <= hi:  # also false for NaN
+            if not lo <= value <= hi or (lo_open and value == lo):  # also false for NaN
                 return self._refuse(REFUSED_INVALID, j, value, now)
             if (tighten < 0 and value > now) or (tighten > 0 and value < now):
                 return self._refuse(REFUSED_LOOSEN, j, value, now)
