@@ -10,6 +10,7 @@ import time
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from mailbox_serve import serve
 
 from ehss_rt.config import load_config
 from ehss_rt.console.server import strict_json
@@ -67,15 +68,6 @@ def _mailbox(values: dict[str, float], tmp_path):
     a = Audited(tmp_path, values)
     return a.box, a.sup, a
 
-
-def serve(box, k: int, state: int) -> int:
-    """Call the mailbox as the loop does (cycle after cycle while the request byte differs
-    from the one it returned), from cycle ``k``; returns the request seen."""
-    seen = -1
-    while seen != box.view[0]:
-        seen, _ = box.service(k, k * 0.001, state)
-        k += 1
-    return seen
 
 
 def _status(buf) -> tuple[int, int, int]:

@@ -8,6 +8,7 @@ import json
 import struct
 
 import pytest
+from mailbox_serve import serve
 
 from ehss_rt.core import recorder_writer
 from ehss_rt.core.mailbox import (
@@ -31,15 +32,6 @@ class Sup:
     state = RUNNING
     trip = None
 
-
-def serve(box, k: int, state: int) -> int:
-    """Call the mailbox as the loop does (cycle after cycle while the request byte differs
-    from the one it returned), from cycle ``k``; returns the request seen."""
-    seen = -1
-    while seen != box.view[0]:
-        seen, _ = box.service(k, k * 0.001, state)
-        k += 1
-    return seen
 
 
 def _ack(box: Mailbox) -> tuple[int, int]:
