@@ -21,8 +21,9 @@ from typing import Any, ClassVar
 
 from ehss_rt.drivers.base import OK, Driver, PositionSample
 
+from ehss_rt.core.daq import AuxBank, plant_value
 from ehss_rt.plant import make_plant
-from ehss_rt.schema import Key
+from ehss_rt.schema import ConfigError, Key
 
 MAX_DELAY_CYCLES = 100
 
@@ -102,6 +103,13 @@ class SimPlant(Driver):
         self._reads = 0
         # The last delay_cycles true (position, velocity) pairs, oldest first.
         self._history: list[tuple[float, float]] = []
+        # Auxiliary channels (ehss_rt.core.daq): the plant's own states, read as they are.
+        self.aux = AuxBank.from_config(cfg)
+        for entry in cfg.get("sensor", {}).get("aux", []):
+            if plant_value(self.sim, entry) != plant_value(self.sim, entry):
+                raise ConfigError(f"sensor.aux {entry['name']!r}: the simulated plant "
+                                  f"({cfg['plant']['model']} model) has no such state; give "
+                                  "sim_value")
 
     def open(self) -> None:
         if self._opened:  # one object, two roles: opened once by each
@@ -136,6 +144,12 @@ class SimPlant(Driver):
         self._reads += 1
         sample.set(position, stamp_ns, OK, "")
         sample.velocity_mps = velocity
+        aux = self.aux
+        if aux is not None:
+            sim = self.sim
+            for ch in aux.channels:
+                ch.take_value(plant_value(sim, ch.entry), stamp_ns)
+            aux.finish()
         return sample
 
     def write(self, volts: float) -> bool:

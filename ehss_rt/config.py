@@ -125,6 +125,12 @@ SAFETY = {
                        max=10.0),
     "tail_s": Key(float, 0.5, "recording goes on this long after a trip", "s", min=0.0,
                   max=60.0),
+    "pressure_max_pa": Key(float, None, "over-pressure trip on every pressure channel of "
+                           "sensor.aux (a channel's own pressure_max_pa replaces it)", "Pa",
+                           min=0.0, min_exclusive=True, optional=True),
+    "oil_temp_warn_c": Key(float, None, "oil temperature (sensor.aux oil_temp_c) that warns",
+                           "degC", optional=True),
+    "oil_temp_max_c": Key(float, None, "oil temperature that trips", "degC", optional=True),
 }
 
 RECORD = {
@@ -136,6 +142,11 @@ RECORD = {
 DRIVER = {
     "driver": Key(str, "sim", "driver name (drivers.SENSORS / drivers.VALVES)"),
 }
+
+AUX = Key(list, [], "auxiliary analog channels, one [[sensor.aux]] table each "
+          "(ehss_rt/core/daq.py, docs/daq.md)")
+# The drivers that carry them (serial ADC and CAN: not yet).
+AUX_DRIVERS = ("sim", "modbus")
 
 HIL = {
     "server": Key(str, "", "plant server to start as a child process ('' = none)",
@@ -238,7 +249,8 @@ def _driver_schema(role: str, name: str) -> Schema:
         raise ConfigError(f"{role}.driver: unknown driver {name!r}{_suggest(name, table)}"
                           f" (known: {', '.join(sorted(table))})")
     cls = drivers.load(role, name)
-    return {**DRIVER, **getattr(cls, "OPTIONS", {})}
+    extra = {"aux": AUX} if role == "sensor" else {}
+    return {**DRIVER, **extra, **getattr(cls, "OPTIONS", {})}
 
 
 def _suggest(word: str, known: Iterable[str]) -> str:
@@ -392,6 +404,7 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
             raise ConfigError(f"plant.parameters: {str(exc).splitlines()[0]}") from None
         plant["i_fs_a"] = params.i_fs if plant["i_fs_a"] is None else plant["i_fs_a"]
         plant["tau_s"] = params.tau if plant["tau_s"] is None else plant["tau_s"]
+    _aux_checks(cfg)
     ref = cfg["reference"]
     if ref["kind"] == "csv" and not ref["file"]:
         raise ConfigError("reference.file: a CSV profile needs a file")
@@ -403,6 +416,20 @@ def _cross_checks(cfg: dict[str, Any]) -> None:
         raise ConfigError(f"controller.ntsm.velocity: 'true' needs a sensor that reports the "
                           f"load velocity (sensor.driver = 'sim'); {sensor!r} reports position "
                           "only: use 'differentiator'")
+
+
+def _aux_checks(cfg: dict[str, Any]) -> None:
+    from ehss_rt.core.daq import parse_entries
+
+    sensor = cfg["sensor"]
+    sensor["aux"] = parse_entries(cfg)
+    if sensor["aux"] and sensor["driver"] not in AUX_DRIVERS:
+        raise ConfigError(f"sensor.aux: not carried by sensor.driver = {sensor['driver']!r} "
+                          f"yet (only {', '.join(AUX_DRIVERS)})")
+    safety = cfg["safety"]
+    warn, top = safety["oil_temp_warn_c"], safety["oil_temp_max_c"]
+    if warn is not None and top is not None and warn >= top:
+        raise ConfigError("safety.oil_temp_warn_c must be below safety.oil_temp_max_c")
 
 
 def public(cfg: Mapping[str, Any]) -> dict[str, Any]:

@@ -23,7 +23,7 @@ import numpy as np
 from ehss_rt.drivers.base import FAULT, STALE, Driver, PositionSample
 
 SENSOR_KINDS = ("dropout", "freeze", "spike", "nan", "current_out_of_range", "noise_burst",
-                "latency", "disconnect")
+                "latency", "disconnect", "over_pressure")
 VALVE_KINDS = ("valve_write_failure", "safe_refused")
 LOOP_KINDS = ("overrun_storm",)
 KINDS = SENSOR_KINDS + VALVE_KINDS + LOOP_KINDS
@@ -45,6 +45,8 @@ EXPECTED_TRIP: dict[str, tuple[str, ...]] = {
     "noise_burst": ("velocity_limit",),
     "latency": ("overrun",),
     "disconnect": ("sensor_fault", "valve_fault"),
+    # the first pressure channel of sensor.aux reads OVER_PRESSURE_PA (a relief valve stuck)
+    "over_pressure": ("over_pressure",),
     "valve_write_failure": ("valve_fault",),
     # The I/O module refuses every write: the command, then the centring and the disable.
     # On the wrapper the valve write fails first; behind a Modbus server answering every
@@ -92,7 +94,12 @@ REFUSED_SAFE_REASON = "injected: the module refuses the centre write and the dis
 PATH_KINDS = {"serial_backlog": "serial", "late_poll_reply": "serial",
               "can_error_frame": "can", "fast_board": "serial",
               "replayed_reply": "modbus-rtu"}
-CASE_SETS = {("serial", "late_poll_reply"): ['sensor.mode="poll"']}
+# The simulated plant's p1 and p2 as auxiliary channels, an over-pressure limit above the
+# supply pressure (30 bar: no chamber can exceed it, so only the injection trips).
+AUX_SETS = ['sensor.aux=[{name="p1_pa"}, {name="p2_pa"}]', "safety.pressure_max_pa=40e5"]
+CASE_SETS = {("serial", "late_poll_reply"): ['sensor.mode="poll"'],
+             ("sim", "over_pressure"): AUX_SETS}
+OVER_PRESSURE_PA = 1e9  # 10 kbar: beyond any limit
 BUS_FAULTS = {("can", "can_error_frame")}
 
 # NAMUR NE43: a 4-20 mA signal at or below 3.6 mA is a failure (a broken wire reads ~0..2 mA).
@@ -147,6 +154,13 @@ class FaultySensor(Driver):
         self.held = math.nan
         self.rng = random.Random(seed)
         self.OPTIONS = getattr(inner, "OPTIONS", {})
+        self.aux = getattr(inner, "aux", None)  # the auxiliary channels, shared with the loop
+        if any(s.kind == "over_pressure" for s in self.specs):
+            from ehss_rt.config import ConfigError
+
+            if self.aux is None or not self.aux.pressures:
+                raise ConfigError("--fault over_pressure: needs a pressure channel in "
+                                  "sensor.aux (e.g. p1_pa)")
 
     def open(self) -> None:
         self.inner.open()
@@ -211,6 +225,10 @@ class FaultySensor(Driver):
         elif kind == "disconnect":
             out.status = FAULT
             out.reason = "injected disconnect"
+        elif kind == "over_pressure":  # a plausible, healthy reading far above the limit
+            channel = self.aux.pressures[0]
+            channel.value = OVER_PRESSURE_PA
+            self.aux.finish()
 
     def __getattr__(self, name: str) -> Any:  # write/enable/safe when it also is the valve
         return getattr(self.inner, name)
@@ -349,6 +367,8 @@ PROTOCOL_PATHS = ("modbus-tcp", "modbus-rtu")
 PROTOCOL_ONLY = ("modbus-rtu",)
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
+# Auxiliary channels: on the simulated plant only so far (docs/daq.md).
+NOT_APPLICABLE |= {(path, "over_pressure") for path in ("modbus-tcp", "serial", "can")}
 
 FAULT_AT_S = 1.0
 RUN_S = 2.5

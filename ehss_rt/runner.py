@@ -18,9 +18,9 @@ from typing import Any
 from ehss_rt import drivers
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError, public
 from ehss_rt.core import rt
+from ehss_rt.core.daq import run_columns
 from ehss_rt.core.loop import Loop, LoopStats, StopRequests
 from ehss_rt.core.safety import Supervisor
-from ehss_rt.core.signals import COLUMNS, UNITS
 from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
 from ehss_rt.reference import make_reference
@@ -59,6 +59,7 @@ class RunResult:
     driver_errors: list[str] = field(default_factory=list)  # exceptions the guards caught
     metrics: dict[str, Any] | None = None  # recording off: from the run kept in memory
     trace: dict[str, Any] | None = None  # recording off: the columns the metrics came from
+    warnings: list[dict[str, Any]] = field(default_factory=list)  # the supervisor's, noted
 
 
 def package_versions() -> dict[str, str]:
@@ -228,9 +229,12 @@ class Run:
         if opts.wrap_drivers is not None:
             sensor, valve = opts.wrap_drivers(sensor, valve)
         self.sensor, self.valve = sensor, valve
+        # The auxiliary channels' bank, owned by the sensor that reads them (ehss_rt.core.daq)
+        self.aux = getattr(sensor, "aux", None)
+        self.columns, units = run_columns(cfg["sensor"]["aux"])
         self.supervisor = Supervisor({**cfg["safety"], "u_max_v": self.limit.u_max_v,
                                       "slew_v_per_s": self.limit.slew_v_per_s}, dt_s, valve,
-                                     hold_valve=opts.dry_run)
+                                     hold_valve=opts.dry_run, aux=self.aux)
         bind = getattr(controller, "bind_supervisor", None)
         if bind is not None:
             bind(self.supervisor)
@@ -259,7 +263,7 @@ class Run:
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
             "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
             "controller_resolved": controller_cfg, "command_limit": self.limit.as_dict(),
-            "units": UNITS, **(opts.header_extra or {}),
+            "units": units, **(opts.header_extra or {}),
         }
         return self
 
@@ -303,8 +307,9 @@ class Run:
         if self.path is not None:
             from ehss_rt.core.recorder import Recorder
 
-            self.recorder = Recorder(self.path, COLUMNS, self.header,
-                                     rate_hz=loop_cfg["rate_hz"], overwrite=True)
+            self.recorder = Recorder(self.path, self.columns, self.header,
+                                     rate_hz=loop_cfg["rate_hz"], overwrite=True,
+                                     extra_values=self.aux.values if self.aux else None)
         else:  # no file, but the metrics still need the run
             from ehss_rt.metrics import MetricsTrace
 
@@ -384,7 +389,9 @@ class Run:
             stopped_by_operator=STOP.count > self.options.stop_baseline,
             valve_safe_confirmed=sup.valve_unsafe_reason is None,
             valve_safe_reason=sup.valve_unsafe_reason, driver_errors=driver_errors,
-            metrics=metrics, trace=trace)
+            metrics=metrics, trace=trace,
+            warnings=[dict(t.as_dict(), count=sup.warning_count[k])
+                      for k, t in sup.warnings.items()])
 
 
 def _resolve_controller_cfg(cfg: dict[str, Any], controller: Any) -> dict[str, Any] | None:
@@ -494,6 +501,8 @@ def summarise(result: RunResult, cfg: dict[str, Any], plot: str | None) -> dict[
         "rt_status": result.rt_status, "controller": cfg["controller"]["kind"],
         "stopped_by_operator": result.stopped_by_operator,
     })
+    if result.warnings:
+        out["warnings"] = result.warnings
     if result.dry_run:
         out["dry_run"] = True
         out["would_trip"] = result.would_trip
@@ -535,6 +544,9 @@ def format_summary(summary: dict[str, Any]) -> str:
         ("recording", summary.get("recording")),
         ("plot", summary.get("plot")),
     ]
+    for t in summary.get("warnings", []):
+        rows.append(("warning", f"{t['kind']} at t = {t['t_s']:.3f} s (cycle {t['cycle']}, "
+                     f"x{t['count']}): {t['detail']}"))
     if summary.get("dry_run"):
         for t in summary.get("would_trip", []):
             rows.append(("would trip", f"{t['kind']} at t = {t['t_s']:.3f} s (cycle {t['cycle']},"

@@ -219,12 +219,12 @@ def column(data: np.ndarray, header: dict[str, Any], name: str) -> np.ndarray:
 
 
 _APPENDER_TEMPLATE = """\
-def factory(rec, pack_into, ring, ctrl, nslots, row_bytes):
+def factory(rec, pack_into, ring, ctrl, nslots, row_bytes, x):
     def append({names}):
         head = rec.rows_appended
         if head - rec._tail >= nslots and rec._ring_full(head):
             return
-        pack_into(ring, (head % nslots) * row_bytes, {names})
+        pack_into(ring, (head % nslots) * row_bytes, {names}{extra})
         head += 1
         ctrl[{head_index}] = head
         rec.rows_appended = head
@@ -232,21 +232,33 @@ def factory(rec, pack_into, ring, ctrl, nslots, row_bytes):
 """
 
 
+def appender_source(n_args: int, n_extra: int = 0) -> str:
+    """The source :func:`_make_appender` compiles: ``n_args`` positional parameters, then
+    ``n_extra`` values read from the list ``x`` in place (the auxiliary channels,
+    ehss_rt.core.daq): no tuple is built, and with no extra values the code is that of a
+    recorder without them."""
+    names = ", ".join(f"v{i}" for i in range(n_args))
+    extra = "".join(f", x[{i}]" for i in range(n_extra))
+    return _APPENDER_TEMPLATE.format(names=names, extra=extra, head_index=HEAD_INDEX)
+
+
 def _make_appender(rec: Recorder, pack_into: Callable[..., None], ring: memoryview,
-                   ctrl: memoryview, nslots: int, row_bytes: int) -> Callable[..., None]:
-    """Compile ``append`` for exactly ``ncols`` positional parameters.
+                   ctrl: memoryview, nslots: int, row_bytes: int,
+                   extra_values: list[float] | None = None) -> Callable[..., None]:
+    """Compile ``append`` for exactly ``ncols - len(extra_values)`` positional parameters.
 
     ``def append(*values)`` builds a tuple per call and forwards it through the generic
     call path; named parameters avoid both (~300 ns/call less for 24 columns, ~450 ns
     instead of ~750 ns; tools/bench_recorder.py), and the rest are closure cells.
     """
-    names = ", ".join(f"v{i}" for i in range(row_bytes // 8))
-    src = _APPENDER_TEMPLATE.format(names=names, head_index=HEAD_INDEX)
+    n_extra = len(extra_values) if extra_values is not None else 0
+    n_args = row_bytes // 8 - n_extra
+    src = appender_source(n_args, n_extra)
     namespace: dict[str, Any] = {}
     exec(compile(src, f"<ehss_rt.core.recorder append, {row_bytes // 8} columns>", "exec"),
          namespace)
     fn: Callable[..., None] = namespace["factory"](rec, pack_into, ring, ctrl, nslots,
-                                                    row_bytes)
+                                                    row_bytes, extra_values)
     fn.__doc__ = "Append one row (exactly one value per column); never blocks."
     return fn
 
@@ -325,7 +337,8 @@ class Recorder:
 
     def __init__(self, path: str | Path, columns: Sequence[str], header: dict[str, Any],
                  ring_seconds: float = 20.0, rate_hz: float = 1000.0, *,
-                 overwrite: bool = False, fsync_interval_s: float = 0.0) -> None:
+                 overwrite: bool = False, fsync_interval_s: float = 0.0,
+                 extra_values: list[float] | None = None) -> None:
         refusal = store_order_refusal("the recorder's ring")
         if refusal is not None:
             raise ConfigError(refusal)
@@ -336,6 +349,11 @@ class Recorder:
             raise ValueError(f"duplicate column names in {columns}")
         if not (ring_seconds > 0 and rate_hz > 0):
             raise ValueError("ring_seconds and rate_hz must be > 0")
+        # The last len(extra_values) columns come from this list (updated in place by the
+        # sensor), not from the append call's arguments.
+        self.extra_values = extra_values
+        if extra_values is not None and not 0 < len(extra_values) < len(columns):
+            raise ValueError("extra_values must be shorter than the columns and not empty")
         self.path = Path(path)
         self.columns = columns
         self.header = dict(header)
@@ -419,7 +437,7 @@ class Recorder:
         self.audit = AuditRing(self._ctrl, self._events)  # type: ignore[arg-type]
         self.append = _make_appender(  # type: ignore[method-assign]
             self, self._struct.pack_into, self._ring, self._ctrl,  # type: ignore[arg-type]
-            self.nslots, self.row_bytes)
+            self.nslots, self.row_bytes, self.extra_values)
         self._state = "open"
         self._tail = 0  # last: enables the fast path
         return self

@@ -22,6 +22,7 @@ STOPPING = 2
 TRIPPED = 3
 DONE = 4
 STATE_NAMES = ("starting", "running", "stopping", "tripped", "done")
+STATUS_NAMES = ("OK", "STALE", "FAULT")  # a sample's status (ehss_rt.drivers.base)
 
 BIG = 1e300
 
@@ -45,7 +46,15 @@ TRIP_EXIT_CODES = {
     "valve_fault": EXIT_VALVE,
     "overrun": EXIT_TIMING,
     "estop": EXIT_STOP,
+    # the auxiliary channels (ehss_rt.core.daq): a pressure or the oil beyond its limit is
+    # the process leaving its envelope; a channel whose fault policy is "trip", a failed
+    # measurement
+    "over_pressure": EXIT_LIMIT,
+    "oil_temp_limit": EXIT_LIMIT,
+    "aux_fault": EXIT_SENSOR,
 }
+# Noted, never tripping: the oil getting warm, a channel whose fault policy is "warn".
+WARNING_KINDS = ("oil_temp_high", "aux_fault")
 
 
 class Trip:
@@ -81,8 +90,12 @@ class Trip:
 
 class Supervisor:
     def __init__(self, safety: dict[str, Any], dt_s: float, valve: Any,
-                 hold_valve: bool = False) -> None:
+                 hold_valve: bool = False, aux: Any = None) -> None:
         self.valve = valve
+        self.aux = aux  # ehss_rt.core.daq.AuxBank, or None: no auxiliary channels
+        temp_warn, temp_max = safety.get("oil_temp_warn_c"), safety.get("oil_temp_max_c")
+        self.oil_warn_c = BIG if temp_warn is None else temp_warn
+        self.oil_max_c = BIG if temp_max is None else temp_max
         self.dt_s = dt_s
         self.hold_valve = hold_valve  # dry run: never enable, never write
         self.u_max = safety["u_max_v"]
@@ -103,6 +116,10 @@ class Supervisor:
         self.trip: Trip | None = None
         self.would_trip: dict[str, Trip] = {}  # dry run: what would have tripped, first time
         self.would_trip_count: dict[str, int] = {}
+        self.warnings: dict[str, Trip] = {}  # noted, not tripping: the first of each kind
+        self.warning_count: dict[str, int] = {}
+        for ch in self.aux.channels if self.aux is not None else ():
+            ch.stale = 0
         self.healthy = 0
         self.stale = 0
         self.frozen = 0
@@ -163,6 +180,8 @@ class Supervisor:
                                  cycle, t_s, position, u_cmd) or bad
         else:
             self.frozen = 0
+        if self.aux is not None:
+            bad = self._check_aux(cycle, t_s, position, u_cmd) or bad
         if bad:
             return 0.0
         if state == STARTING:
@@ -219,6 +238,59 @@ class Supervisor:
                 self.make_valve_safe()
             return 0.0
         return u
+
+    def _check_aux(self, cycle: int, t_s: float, position: float, u_cmd: float) -> bool:
+        """The auxiliary channels: health by each one's policy (a STALE one as the position's,
+        after stale_cycles), over-pressure, oil temperature. Their values never touch the
+        position's checks. True: tripped."""
+        bad = False
+        aux = self.aux
+        for ch in aux.channels:
+            status = ch.status
+            if status == OK:
+                ch.stale = 0
+                continue
+            if status != FAULT:
+                ch.stale += 1
+                if ch.stale < self.stale_cycles:
+                    continue
+            policy = ch.policy
+            if policy == "ignore":
+                continue
+            if policy == "warn" and "aux_fault" in self.warnings:
+                self.warning_count["aux_fault"] += 1
+                continue
+            detail = (f"{ch.name}: {ch.reason} ({STATUS_NAMES[status]}, age "
+                      f"{ch.age_ns * 1e-6:.1f} ms)")
+            if policy == "trip":
+                bad = self._trip("aux_fault", detail, cycle, t_s, position, u_cmd) or bad
+            else:
+                self._warn("aux_fault", detail, cycle, t_s, position, u_cmd)
+        for ch in aux.pressures:
+            value = ch.value
+            if ch.status == OK and value > ch.pressure_max:
+                bad = self._trip("over_pressure", f"{ch.name} {value * 1e-5:.2f} bar above "
+                                 f"{ch.pressure_max * 1e-5:.2f} bar", cycle, t_s, position,
+                                 u_cmd) or bad
+        oil = aux.oil_temp
+        if oil is not None and oil.status == OK:
+            temp = oil.value
+            if temp > self.oil_max_c:
+                bad = self._trip("oil_temp_limit", f"oil {temp:.1f} degC above "
+                                 f"{self.oil_max_c} degC", cycle, t_s, position, u_cmd) or bad
+            elif temp > self.oil_warn_c:
+                self._warn("oil_temp_high", f"oil {temp:.1f} degC above {self.oil_warn_c} "
+                           "degC", cycle, t_s, position, u_cmd)
+        return bad
+
+    def _warn(self, kind: str, detail: str, cycle: int, t_s: float, position: float,
+              u_cmd: float) -> None:
+        """Note a warning: the first of each kind with its values, and how often."""
+        if kind in self.warnings:
+            self.warning_count[kind] += 1
+            return
+        self.warnings[kind] = self._make_trip(kind, detail, cycle, t_s, position, u_cmd)
+        self.warning_count[kind] = 1
 
     def request_stop(self) -> None:
         """Operator stop: ramp the command to 0 V, then disable."""
