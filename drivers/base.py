@@ -203,6 +203,10 @@ class Driver:
         if not isinstance(sample, PositionSample):
             sample = vars(self).setdefault("_guard_sample", PositionSample())
         sample.fault(reason)
+        aux = vars(self).get("aux")  # auxiliary channels (ehss_rt.core.daq): none read either
+        if aux is not None:
+            aux.fail_all(reason)
+            aux.finish()
         return sample
 
     def _output_raised(self, exc: BaseException, fn: Callable[..., Any]) -> bool:

@@ -53,6 +53,7 @@ from ehss_rt.drivers.modbus_wire import (
 )
 from ehss_rt.drivers.modbus_wire import OK as REPLY_OK
 
+from ehss_rt.core.daq import AuxBank
 from ehss_rt.schema import ConfigError, Key
 
 __all__ = ["EXCEPTION_NAMES", "AnalogScale", "LinearScale", "ModbusAnalogOutput",
@@ -418,6 +419,42 @@ def _rotate(options: dict[str, Any]) -> int:
     return 0
 
 
+# One read request carries at most 125 registers (FC 3/4, the read of FC 23); an RTU read
+# may ask for up to 16 more (rotation_registers).
+AUX_SPAN_MAX = 125 - 16
+
+
+def _aux_overlaps(options: dict[str, Any], cfg: dict[str, Any], count: int) -> None:
+    """Two signals on one register of the sensor's unit: refused (one line, exit 2)."""
+    used: dict[tuple[str, int], str] = {}
+
+    def claim(table: str, address: int, n: int, what: str) -> None:
+        for a in range(address, address + n):
+            other = used.setdefault((table, a), what)
+            if other != what:
+                raise ConfigError(f"sensor.aux: {what} and {other} overlap at {table} "
+                                  f"register {a}")
+
+    claim(options["table"], options["address"], count, "the position")
+    st = options["status"]
+    if st["table"] != "none":
+        claim(st["table"], st["address"], 1, "sensor.status")
+    if options.get("sequence_register", -1) >= 0:
+        claim("holding", options["sequence_register"], 1, "sensor.sequence_register")
+    ao = cfg.get("valve", {}).get("modbus")
+    if isinstance(ao, dict) and all(ao.get(k) == options[k] for k in ("mode", "endpoint",
+                                                                        "unit")):
+        claim("holding", ao["address"], 1, "valve.modbus.address")
+        if ao["monitor"]["table"] != "none":
+            claim(ao["monitor"]["table"], ao["monitor"]["address"], 1, "valve.modbus.monitor")
+        if ao["watchdog"]["address"] >= 0:
+            claim("holding", ao["watchdog"]["address"], 1, "valve.modbus.watchdog")
+        if ao["enable"]["kind"] == "holding":
+            claim("holding", ao["enable"]["address"], 1, "valve.modbus.enable")
+    for e in options.get("aux", []):
+        claim(e["table"], e["address"], FORMATS[e["format"]][1], f"channel {e['name']!r}")
+
+
 class PositionLayout:
     """Where the sensor's value (and an adjacent status word) sit in one register read."""
 
@@ -455,6 +492,24 @@ class PositionLayout:
                 self.status_offset += self.first - lo
             self.first, self.count = lo, hi - lo
             self.sequence_offset = seq - lo
+        # Auxiliary channels (ehss_rt.core.daq) in the position's table join its request
+        # (FC 23 included, which builds this same layout): (channel index, reply offset)
+        self.aux_offsets: list[tuple[int, int]] = []
+        same = [(i, e) for i, e in enumerate(options.get("aux", []))
+                if e["table"] == options["table"]]
+        if same:
+            lo = min(self.first, *(e["address"] for _, e in same))
+            hi = max(self.first + self.count,
+                     *(e["address"] + FORMATS[e["format"]][1] for _, e in same))
+            if hi - lo > AUX_SPAN_MAX:
+                raise ConfigError(f"sensor.aux: the position and the channels in {options['table']}"
+                                  f" registers span {hi - lo} registers, at most {AUX_SPAN_MAX} "
+                                  "(one request)")
+            for name in ("status_offset", "sequence_offset"):
+                if getattr(self, name) >= 0:
+                    setattr(self, name, getattr(self, name) + self.first - lo)
+            self.first, self.count = lo, hi - lo
+            self.aux_offsets = [(i, e["address"] - lo) for i, e in same]
         self.value_offset: int = options["address"] - self.first
 
 
@@ -559,6 +614,29 @@ class ModbusPositionSensor(Driver):
         self.sample = PositionSample()
         self.bus: ModbusBus | None = None
         self.last_raw: int | float = 0
+        # Auxiliary channels on this unit: those in the position's table ride on its
+        # request; the others take one more request per cycle, within the same deadline.
+        self.aux = AuxBank.from_config(cfg)
+        self._regs: list[int] | None = None  # the position request's registers this cycle
+        self._stamp_ns = 0
+        self._deadline_ns = 0
+        self._aux_reason = "not read"
+        if self.aux is not None:
+            entries = options["aux"]
+            _aux_overlaps(options, cfg, self.codec.count)
+            self.aux_codecs = [RegisterCodec(e["format"], e["word_order"]) for e in entries]
+            other = [(i, e) for i, e in enumerate(entries) if e["table"] != options["table"]]
+            self.aux_req: Request | None = None
+            self.aux_other: list[tuple[int, int]] = []
+            if other:
+                lo = min(e["address"] for _, e in other)
+                hi = max(e["address"] + FORMATS[e["format"]][1] for _, e in other)
+                if hi - lo > AUX_SPAN_MAX:
+                    raise ConfigError(f"sensor.aux: the channels in {other[0][1]['table']} "
+                                      f"registers span {hi - lo}, at most {AUX_SPAN_MAX}")
+                fc = READ_HOLDING if other[0][1]["table"] == "holding" else READ_INPUT
+                self.aux_req = Request(self.unit, fc, lo, hi - lo, rotate=rotate)
+                self.aux_other = [(i, e["address"] - lo) for i, e in other]
 
     def open(self) -> None:
         if self.bus is None:
@@ -571,14 +649,54 @@ class ModbusPositionSensor(Driver):
 
     def read(self) -> PositionSample:
         # (drivers.base.Driver guards read() and close() against a bug's exception)
+        sample = self._read_position()
+        if self.aux is not None:
+            self._read_aux()
+        return sample
+
+    def _read_aux(self) -> None:
+        """The auxiliary channels: from the position's registers, and the other table's
+        request. A channel's failure is its own: the position's sample is not touched."""
+        aux = self.aux
+        assert aux is not None
+        channels, codecs = aux.channels, self.aux_codecs
+        mono = time.monotonic_ns
+        regs, stamp = self._regs, self._stamp_ns
+        if regs is None:
+            for i, _ in self.layout.aux_offsets:
+                channels[i].fail(self._aux_reason)
+        else:
+            age = mono() - stamp
+            for i, offset in self.layout.aux_offsets:
+                channels[i].take_raw(codecs[i].decode(regs, offset), stamp, age)
+        req = self.aux_req
+        if req is not None:
+            bus = self.bus
+            sent = mono()
+            if bus is not None and bus.request(req, self._deadline_ns, self.timeout_ms):
+                stamp = (sent + mono()) // 2
+                age = mono() - stamp
+                regs = req.registers
+                for i, offset in self.aux_other:
+                    channels[i].take_raw(codecs[i].decode(regs, offset), stamp, age)
+            else:
+                reason = req.reason if bus is not None else "not open"
+                for i, _ in self.aux_other:
+                    channels[i].fail(reason)
+        aux.finish()
+
+    def _read_position(self) -> PositionSample:
         sample = self.sample
         bus = self.bus
+        self._regs = None
         if bus is None:
+            self._aux_reason = "not open"
             sample.fault("not open")
             return sample
         mono = time.monotonic_ns
         sent = mono()
         deadline = sent + self.timeout_ns
+        self._deadline_ns = deadline
         # Read by the valve's FC 23 write since the last read(), and still within its bound
         # (one loop period plus the write's timeout): after a stall the reading of the old
         # transaction is not this cycle's position -- the sensor asks for a fresh one.
@@ -594,12 +712,14 @@ class ModbusPositionSensor(Driver):
                 req.set_word(self.sequence)
                 req.echo_value = self.sequence
             if not bus.request(req, deadline, self.timeout_ms):
+                self._aux_reason = req.reason
                 sample.fault(req.reason)
                 return sample
             # The module took the value while the request was in flight: the midpoint is
             # the best estimate of when, and halves the jitter a receive-time stamp carries.
             stamp = (sent + mono()) // 2
             regs = req.registers
+        self._regs, self._stamp_ns = regs, stamp
         if self.status_offset >= 0:
             status = regs[self.status_offset]
             if status & self.status_mask:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 from ehss_rt.drivers.sim import PlantSimulator
@@ -64,6 +65,13 @@ class RealTimePlant:
         with self.lock:
             self._advance_to_now()
             return self.sim.plant.position_m
+
+    def read(self, accessor: Callable[[PlantSimulator], float]) -> float:
+        """A value of the plant now, through ``accessor`` (which only reads it): the
+        auxiliary channels' pressures, spool and temperature."""
+        with self.lock:
+            self._advance_to_now()
+            return accessor(self.sim)
 
     def set_command(self, volts: float) -> None:
         with self.lock:

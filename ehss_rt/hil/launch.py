@@ -48,11 +48,30 @@ def _substitute(node: Any, endpoint: str) -> Any:
     return node
 
 
+def _aux_set(cfg: dict[str, Any]) -> list[str]:
+    """The run's auxiliary channels for the server (they may come from --set, which the
+    server, reading the file, would not see): the map is the client's own."""
+    entries = cfg["sensor"].get("aux") or []
+    if not entries:
+        return []
+
+    def value(v: Any) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return json.dumps(v)  # str, int, finite float: TOML reads JSON's spelling
+
+    tables = ["{" + ", ".join(f"{k} = {value(v)}" for k, v in e.items() if v is not None) + "}"
+              for e in entries]
+    return ["--set", "sensor.aux=[" + ", ".join(tables) + "]"]
+
+
 def start_server(cfg: dict[str, Any], extra: list[str] | None = None
                  ) -> tuple[ServerProcess, dict[str, Any]]:
     hil = cfg["hil"]
     cmd = [sys.executable, "-m", "ehss_rt.cli", "plant-server", "--protocol", hil["server"],
-           cfg["_source"], *[str(a) for a in hil["args"]], *(extra or [])]
+           cfg["_source"], *[str(a) for a in hil["args"]], *_aux_set(cfg), *(extra or [])]
     # Started before the loop pins itself: off the loop's CPU; the server may then raise its
     # own priority (it stands in for an I/O module).
     proc = sidecar.start(cmd, loop_cpu=cfg["loop"]["cpu"], stdout=subprocess.PIPE, text=True)

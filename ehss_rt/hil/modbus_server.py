@@ -128,6 +128,10 @@ class PlantModbus:
         self.position = _Field(TABLE_BLOCK[sensor["table"]], sensor["address"],
                                self.pos_codec.count)
         self.burnout_codes = list(sensor["burnout_codes"])
+        # auxiliary channels (ehss_rt.core.daq) on the sensor's unit: the plant's pressures,
+        # spool and temperature, as the channel's transmitter and input would publish them
+        self.aux: list[tuple[_Field, Callable[[], list[int]]]] = [
+            self._aux_field(entry) for entry in sensor.get("aux", [])]
         # the valve reference, relative to centre, from the module's raw code
         unipolar = valve["reference"] == "unipolar"
         self.centre_v = 5.0 if unipolar else 0.0
@@ -184,12 +188,31 @@ class PlantModbus:
             self.received = open(options["received"], "a", buffering=1)  # noqa: SIM115
         self._check_layout()
 
+    def _aux_field(self, entry: dict[str, Any]) -> tuple[_Field, Callable[[], list[int]]]:
+        from ehss_rt.core.daq import AuxChannel, plant_value
+
+        channel = AuxChannel(entry, 0)
+        codec = RegisterCodec(entry["format"], entry["word_order"])
+        lo_raw, hi_raw = -math.inf, math.inf
+        if entry["input"] == "current":  # a transmitter saturates at 3.8 / 20.5 mA (NE43)
+            per_ma = (entry["raw_hi"] - entry["raw_lo"]) / 16.0
+            a, b = entry["raw_lo"] - 0.2 * per_ma, entry["raw_lo"] + 16.5 * per_ma
+            lo_raw, hi_raw = min(a, b), max(a, b)
+
+        def regs() -> list[int]:
+            raw = channel.to_raw(self.plant.read(lambda sim: plant_value(sim, entry)))
+            raw = lo_raw if raw < lo_raw else (hi_raw if raw > hi_raw else raw)
+            return codec.encode(codec.clamp(raw))
+
+        return _Field(TABLE_BLOCK[entry["table"]], entry["address"], codec.count), regs
+
     # -- layout -----------------------------------------------------------------------------
 
     def _fields(self) -> list[tuple[int, str, int, int]]:
         """(unit, block, address, count) of everything the clients may touch."""
         out = [(self.sensor_unit, self.position.block, self.position.address,
                 self.position.count)]
+        out += [(self.sensor_unit, f.block, f.address, f.count) for f, _ in self.aux]
         out.append((self.valve_unit, "h", self.ao_address, 1))
         if self.enable_kind != "none":
             out.append((self.valve_unit, "c" if self.enable_kind == "coil" else "h",
@@ -395,6 +418,7 @@ class PlantModbus:
         fields: list[tuple[_Field, Any]] = []
         if unit == self.sensor_unit:
             fields.append((self.position, self._position_regs))
+            fields += self.aux
         if unit == self.valve_unit and self.monitor is not None:
             fields.append((self.monitor, self._monitor_regs))
         for fld, make in fields:
