@@ -174,3 +174,41 @@ def test_overlapping_or_unreachable_registers_are_config_errors(channels, words)
                                               f"sensor.aux={channels}"])
     with pytest.raises(ConfigError, match=words):
         ModbusPositionSensor(cfg["sensor"], cfg)
+
+
+def test_the_rig_templates_commented_channels_map_onto_one_request(tmp_path):
+    """config/rig-modbus.toml's [[sensor.aux]] block, uncommented, is a valid map: five
+    channels next to the position, read in the position's one FC 4 request."""
+    import re
+    import shutil
+    from pathlib import Path
+
+    config = Path(__file__).resolve().parents[2] / "config"
+    text = (config / "rig-modbus.toml").read_text()
+    keys = ("name", "address", "format", "input", "raw_lo", "raw_hi", "value_lo", "value_hi",
+            "burnout_codes", "on_fault", "reason", "pressure_max_pa", "oil_temp_warn_c",
+            "oil_temp_max_c")
+    text = re.sub(r"^# (\[\[sensor\.aux\]\]|(?:" + "|".join(keys) + r") = )", r"\1", text,
+                  flags=re.M)
+    (tmp_path / "rig.toml").write_text(text)
+    shutil.copy(config / "plant-paper.toml", tmp_path)
+    cfg = load_config(tmp_path / "rig.toml")
+    names = [e["name"] for e in cfg["sensor"]["aux"]]
+    assert names == ["p1_pa", "p2_pa", "ps_pa", "oil_temp_c", "spool_v"]
+    assert cfg["safety"]["pressure_max_pa"] == 180e5
+    sensor = ModbusPositionSensor(cfg["sensor"], cfg)
+    assert (sensor.req.address, sensor.req.quantity) == (0, 7) and sensor.aux_req is None
+
+
+def test_fc23_reads_channels_in_holding_registers_in_its_one_request():
+    from ehss_rt.drivers.modbus_io import ModbusAnalogOutput
+
+    cfg = load_config("hil-modbus-tcp-fc23.toml", [
+        'sensor.endpoint="127.0.0.1:1502"', 'valve.modbus.endpoint="127.0.0.1:1502"',
+        'sensor.aux=[{name="p1_pa", table="holding", address=12}, '
+        '{name="p2_pa", table="holding", address=13}]'])
+    sensor = ModbusPositionSensor(cfg["sensor"], cfg)
+    module = ModbusAnalogOutput(cfg["valve"]["modbus"], cfg)
+    # the position at holding 10, the pressures at 12 and 13: one FC 23 reads 10..13
+    assert (module.write_req.address, module.write_req.quantity) == (10, 4)
+    assert sensor.layout.aux_offsets == [(0, 2), (1, 3)] and sensor.aux_req is None
