@@ -18,9 +18,10 @@ from typing import Any
 from ehss_rt import drivers
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError, public
 from ehss_rt.core import rt
-from ehss_rt.core.daq import run_columns
+from ehss_rt.core.daq import run_columns, signals
 from ehss_rt.core.loop import Loop, LoopStats, StopRequests
 from ehss_rt.core.safety import Supervisor
+from ehss_rt.core.signals import LIVE_CHANNELS
 from ehss_rt.drivers.base import Driver
 from ehss_rt.log import get_logger
 from ehss_rt.reference import make_reference
@@ -232,6 +233,8 @@ class Run:
         # The auxiliary channels' bank, owned by the sensor that reads them (ehss_rt.core.daq)
         self.aux = getattr(sensor, "aux", None)
         self.columns, units = run_columns(cfg["sensor"]["aux"])
+        live_channels = LIVE_CHANNELS + tuple(s.name for s in signals(cfg["sensor"]["aux"])
+                                              if s.live)
         self.supervisor = Supervisor({**cfg["safety"], "u_max_v": self.limit.u_max_v,
                                       "slew_v_per_s": self.limit.slew_v_per_s}, dt_s, valve,
                                      hold_valve=opts.dry_run, aux=self.aux)
@@ -263,7 +266,7 @@ class Run:
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "host": platform.node(),
             "rate_hz": loop_cfg["rate_hz"], "clock": loop_cfg["clock"],
             "controller_resolved": controller_cfg, "command_limit": self.limit.as_dict(),
-            "units": units, **(opts.header_extra or {}),
+            "units": units, "live_channels": live_channels, **(opts.header_extra or {}),
         }
         return self
 

@@ -151,11 +151,14 @@ class Console:
         self.mailbox = MailboxClient(spec["mailbox"])
         self.tail = Tail(str(self.recording))
         self.rate_hz = self.tail.rate_hz
+        # the run's live signals: the table's, plus its auxiliary channels (core/daq.py); a
+        # recording of an earlier release names none and has the table's
+        self.channels = tuple(self.tail.header.get("live_channels", LIVE_CHANNELS))
         self.bucket = max(1, round(self.rate_hz / DISPLAY_POINTS_PER_S))
         self.capture = Capture(self.tail.ring, self.tail.columns, self.tail.header, self.rate_hz,
                                self.recording.parent, self.recording.stem)
         self.udp = UdpStream(*spec["stream"], self.rate_hz, spec["stream_hz"],
-                             self.tail.index) if spec.get("stream") else None
+                             self.tail.index, self.channels) if spec.get("stream") else None
         self.clients: dict[web.WebSocketResponse, dict[str, Any]] = {}
         self.last_row: np.ndarray | None = None
         self.write_limit = RateLimit(5.0, 10.0)
@@ -205,7 +208,7 @@ class Console:
             # A virtual clock runs many times faster than real time: wider buckets then, so a
             # browser never gets more than MAX_BUCKETS_PER_TICK per message.
             bucket = max(self.bucket, -(-len(rows) // MAX_BUCKETS_PER_TICK))
-            msg = {"type": "data", **decimate(rows, self.tail.index, bucket),
+            msg = {"type": "data", **decimate(rows, self.tail.index, bucket, self.channels),
                    "health": self.health()}
             text = json.dumps(msg)
             for info in self.clients.values():
@@ -346,7 +349,7 @@ class Console:
         out["operator"] = self.operator["who"] if self.operator and (
             time.monotonic() - self.operator["last"] < OPERATOR_IDLE_S) else None
         out["recording"] = str(self.recording)
-        out["channels"] = list(LIVE_CHANNELS)
+        out["channels"] = list(self.channels)
         out["columns"] = self.tail.columns
         return web.json_response(out)
 
@@ -579,7 +582,7 @@ class Console:
         info: dict[str, Any] = {"queue": asyncio.Queue(WS_QUEUE), "dropped": 0,
                                 "authed": authed}
         self.clients[ws] = info
-        await ws.send_str(json.dumps({"type": "hello", "channels": list(LIVE_CHANNELS),
+        await ws.send_str(json.dumps({"type": "hello", "channels": list(self.channels),
                                       "rate_hz": self.rate_hz, "bucket": self.bucket,
                                       "health": self.health()}))
         sender = asyncio.create_task(self._send(ws, info))

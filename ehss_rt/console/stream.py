@@ -138,8 +138,9 @@ class UdpStream:
     that cannot go now is dropped and counted, never waited for."""
 
     def __init__(self, host: str, port: int, rate_hz: float, hz: float,
-                 index: dict[str, int]) -> None:
+                 index: dict[str, int], channels: tuple[str, ...] = LIVE_CHANNELS) -> None:
         self.target = (host, port)
+        self.channels = (*channels, "state")
         self.every = max(1, round(rate_hz / hz))
         self.index = index
         self.sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
@@ -156,7 +157,7 @@ class UdpStream:
             r = rows[i]
             obj: dict[str, Any] = {"timestamp": float(r[idx["t_s"]]),
                                    "cycle": int(r[idx["cycle"]])}
-            for ch in LIVE_CHANNELS + ("state",):
+            for ch in self.channels:
                 v = float(r[idx[ch]])
                 if math.isfinite(v):
                     obj[ch] = v

@@ -157,7 +157,9 @@ def parse_entries(cfg: dict[str, Any]) -> list[dict[str, Any]]:
             raise ConfigError(f"{where}: on_fault = 'ignore' needs a reason")
         if e["sim_value"] is None:
             e["sim_value"] = SIM_DEFAULTS.get(name)
-        out.append(e)
+        # Unset optional keys left out: the entry is plain TOML again (the console saves
+        # the config), and validates to itself.
+        out.append({k: v for k, v in e.items() if v is not None})
     return out
 
 
@@ -209,7 +211,7 @@ class AuxChannel:
             self.raw_min, self.raw_max = min(a, b), max(a, b)
         self.burnout = frozenset(entry["burnout_codes"])
         self.policy: str = entry["on_fault"]
-        pmax = entry["pressure_max_pa"]
+        pmax = entry.get("pressure_max_pa")
         self.pressure_max = math.inf if pmax is None else pmax
         self.stale = 0  # the supervisor's count of cycles without a fresh value
         # Reasons built once: a faulty channel allocates nothing per cycle.
@@ -315,6 +317,7 @@ def plant_value(sim: Any, entry: dict[str, Any]) -> float:
         return float(plant.params.p_s)
     if name == "spool_v":  # the DHZO's monitor: +-10 V over the spool's +-x_s_max
         return 10.0 * plant.x_s / plant.params.x_s_max
-    if entry["sim_value"] is None:
+    value = entry.get("sim_value")
+    if value is None:
         return math.nan
-    return entry["sim_value"] + entry["sim_drift_per_s"] * sim.t_s
+    return value + entry["sim_drift_per_s"] * sim.t_s
