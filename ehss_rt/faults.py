@@ -97,8 +97,13 @@ PATH_KINDS = {"serial_backlog": "serial", "late_poll_reply": "serial",
 # The simulated plant's p1 and p2 as auxiliary channels, an over-pressure limit above the
 # supply pressure (30 bar: no chamber can exceed it, so only the injection trips).
 AUX_SETS = ['sensor.aux=[{name="p1_pa"}, {name="p2_pa"}]', "safety.pressure_max_pa=40e5"]
+# Over Modbus TCP: the HIL coupler's analog inputs 2 and 3, 4-20 mA over 0..50 bar.
+_AI = 'input="current", raw_lo=0, raw_hi=27648, value_lo=0.0, value_hi=50e5'
+AUX_SETS_MODBUS = [f'sensor.aux=[{{name="p1_pa", address=2, {_AI}}}, '
+                   f'{{name="p2_pa", address=3, {_AI}}}]', "safety.pressure_max_pa=40e5"]
 CASE_SETS = {("serial", "late_poll_reply"): ['sensor.mode="poll"'],
-             ("sim", "over_pressure"): AUX_SETS}
+             ("sim", "over_pressure"): AUX_SETS,
+             ("modbus-tcp", "over_pressure"): AUX_SETS_MODBUS}
 OVER_PRESSURE_PA = 1e9  # 10 kbar: beyond any limit
 BUS_FAULTS = {("can", "can_error_frame")}
 
@@ -367,8 +372,8 @@ PROTOCOL_PATHS = ("modbus-tcp", "modbus-rtu")
 PROTOCOL_ONLY = ("modbus-rtu",)
 # Faults with no meaning on a path: a CANopen or Modbus transmitter reports no loop current.
 NOT_APPLICABLE = {("modbus-tcp", "current_out_of_range"), ("can", "current_out_of_range")}
-# Auxiliary channels: on the simulated plant only so far (docs/daq.md).
-NOT_APPLICABLE |= {(path, "over_pressure") for path in ("modbus-tcp", "serial", "can")}
+# Auxiliary channels: not carried by the serial ADC and CAN sensors yet (docs/daq.md).
+NOT_APPLICABLE |= {(path, "over_pressure") for path in ("serial", "can")}
 
 FAULT_AT_S = 1.0
 RUN_S = 2.5

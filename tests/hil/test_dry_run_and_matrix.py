@@ -101,12 +101,14 @@ def test_fault_matrix_passes_on_every_hil_path(cli, tmp_path: Path):
                 rows[n] = run_case(r["path"], r["fault"], tmp_path)
     # Every path ran: all the fault kinds, less the one a path cannot carry (a 4-20 mA
     # current out of range needs an analogue input: the serial ADC has one, Modbus TCP's
-    # register and CANopen's position object do not).
+    # register and CANopen's position object do not), and an over-pressure where the
+    # sensor carries no auxiliary channels yet (serial, CAN: docs/daq.md).
     for path in HIL_PATHS:
         kinds = {r["fault"] for r in rows if r["path"] == path}
         missing = set(KINDS) - kinds
-        assert missing <= ({"current_out_of_range"} if path != "serial" else set()), (path,
-                                                                                     missing)
+        allowed = {"modbus-tcp": {"current_out_of_range"}, "serial": {"over_pressure"},
+                   "can": {"current_out_of_range", "over_pressure"}}[path]
+        assert missing <= allowed, (path, missing)
     for r in rows:
         case = (r["path"], r["fault"],
                 "retried" if (r["path"], r["fault"]) in retried else "first run")
