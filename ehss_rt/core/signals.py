@@ -89,7 +89,8 @@ def markdown() -> str:
     lines = ["# Signals", "",
              "Every signal a cycle records, generated from `ehss_rt/core/signals.py` "
              "(`python -m ehss_rt.core.signals > docs/signals.md`). Live: shown by the console "
-             "and streamed.", "",
+             "and streamed. A run's auxiliary analog channels (`[[sensor.aux]]`, "
+             "[daq.md](daq.md)) are appended after these.", "",
              "| name | unit | kind | live | what it is |", "|---|---|---|---|---|"]
     for s in SIGNALS:
         lines.append(f"| `{s.name}` | {s.unit or '-'} | {s.kind} | "
