@@ -11,6 +11,8 @@ import numpy as np
 import pytest
 import scipy.io
 from ehss_rt.drivers.base import FAULT, OK, STALE, PositionSample
+from hypothesis import given
+from hypothesis import strategies as st
 
 from ehss_rt.config import ConfigError, load_config
 from ehss_rt.core.daq import AuxBank, parse_entries
@@ -373,3 +375,22 @@ def test_extra_values_are_read_from_the_list_at_append_time(tmp_path):
     with Recorder(tmp_path / "s.ehrec", ["a", "p1_pa"], {}, extra_values=[0.0]) as rec:
         with pytest.raises(TypeError):  # the call still takes exactly the loop's arguments
             rec.appender()(1.0, 2.0)
+
+
+# -- any raw reading ------------------------------------------------------------------------------
+
+
+_CURRENT = _channel(input='"current"', raw_lo=0, raw_hi=27648, value_lo=0.0, value_hi=250e5)
+
+
+@given(raw=st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                     st.integers(-(1 << 40), 1 << 40)))
+def test_any_raw_reading_is_a_value_inside_ne43_or_a_fault_never_an_exception(raw):
+    ch = _CURRENT
+    ch.take_raw(raw, 5, 0)
+    if ch.status == OK:
+        # inside 3.6..21 mA (exclusive): -0.4 mA .. +17 mA over the 16 mA span of 0..250 bar
+        assert -0.4 / 16 * 250e5 < ch.value < 17.0 / 16 * 250e5
+    else:
+        assert ch.status == FAULT and ch.reason and math.isnan(ch.value)
+
