@@ -53,8 +53,6 @@ TRIP_EXIT_CODES = {
     "oil_temp_limit": EXIT_LIMIT,
     "aux_fault": EXIT_SENSOR,
 }
-# Noted, never tripping: the oil getting warm, a channel whose fault policy is "warn".
-WARNING_KINDS = ("oil_temp_high", "aux_fault")
 
 
 class Trip:
@@ -279,16 +277,18 @@ class Supervisor:
                 bad = self._trip("oil_temp_limit", f"oil {temp:.1f} degC above "
                                  f"{self.oil_max_c} degC", cycle, t_s, position, u_cmd) or bad
             elif temp > self.oil_warn_c:
-                self._warn("oil_temp_high", f"oil {temp:.1f} degC above {self.oil_warn_c} "
-                           "degC", cycle, t_s, position, u_cmd)
+                if "oil_temp_high" in self.warnings:  # counted; its text built once
+                    self.warning_count["oil_temp_high"] += 1
+                else:
+                    self._warn("oil_temp_high", f"oil {temp:.1f} degC above "
+                               f"{self.oil_warn_c} degC", cycle, t_s, position, u_cmd)
         return bad
 
     def _warn(self, kind: str, detail: str, cycle: int, t_s: float, position: float,
               u_cmd: float) -> None:
-        """Note a warning: the first of each kind with its values, and how often."""
-        if kind in self.warnings:
-            self.warning_count[kind] += 1
-            return
+        """Note the first warning of a kind with its values (the caller counts the next ones
+        without building their text): the oil getting warm, a channel whose fault policy is
+        "warn"."""
         self.warnings[kind] = self._make_trip(kind, detail, cycle, t_s, position, u_cmd)
         self.warning_count[kind] = 1
 
