@@ -18,7 +18,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "config"
 # The exit code of each trip, from the README's trip table (not from the code's mapping).
 EXIT_CODES = {"position_limit": 3, "velocity_limit": 3, "not_finite": 3, "sensor_fault": 4,
               "sensor_stale": 4, "sensor_frozen": 4, "valve_fault": 5, "overrun": 6,
-              "estop": 7}
+              "estop": 7, "over_pressure": 3}
 HIL_PATHS = ("modbus-tcp", "serial", "can")
 
 
