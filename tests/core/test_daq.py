@@ -176,6 +176,20 @@ def test_over_pressure_in_a_dry_run_is_noted_with_its_own_reason(tmp_path):
     assert np.all(np.isfinite(col["position_m"])) and np.all(col["sensor_status"] == 0)
 
 
+def test_the_dry_run_command_lists_the_injected_over_pressure(cli):
+    import json
+
+    proc = cli("dry-run", "--clock", "virtual", "--duration", "2", "--json", "--no-plot",
+               "--record", "d.ehrec", "--set", 'sensor.aux=[{name="p1_pa"}, {name="p2_pa"}]',
+               "--set", "safety.pressure_max_pa=40e5", "--fault", "over_pressure@1")
+    assert proc.returncode == 0, proc.stderr  # a dry run notes, it does not trip
+    summary = json.loads(proc.stdout)
+    assert summary["trip"] is None
+    (noted,) = summary["would_trip"]
+    assert noted["kind"] == "over_pressure" and noted["exit_code"] == 3
+    assert noted["detail"] == "p1_pa 10000.00 bar above 40.00 bar" and noted["cycle"] == 1000
+
+
 def test_over_pressure_trips_a_run_and_the_valve_goes_safe(tmp_path):
     from ehss_rt.faults import parse_faults, wrapper_for
 
