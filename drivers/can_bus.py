@@ -6,10 +6,15 @@ reference-counted by (interface, channel): the first driver opens it, the last c
 
 Reception, two strategies (``rx``), both bounded so a cycle never waits on the bus:
 
-* ``notifier``: a :class:`can.Notifier` thread blocks in ``bus.recv`` and appends each frame
-  to a bounded deque (oldest dropped when full, counted). ``service()`` in the cycle pops what
-  is there. The cycle pays only for the frames; the thread pays for the interface (slcan
-  parses ASCII byte by byte) -- but it needs the GIL to do so, and competes with the loop.
+* ``notifier``: a receive thread waits in ``bus.recv`` and appends each frame to a bounded
+  deque (oldest dropped when full, counted). ``service()`` in the cycle pops what is there.
+  The cycle pays only for the frames; the thread pays for the interface (slcan parses ASCII
+  byte by byte) -- but it needs the GIL to do so, and competes with the loop. The thread
+  waits in short ``recv`` calls (``RX_WAIT_S``) so it finds the bus empty between frames, and
+  hands each frame on with the start of the last call that found it empty: the frame reached
+  the interface after that, which bounds its age when the interface stamps at parse time
+  (slcan) and the thread ran late (drivers/device_clock.py). ``can.Notifier`` hides those
+  empty reads, so this thread is the project's own.
 * ``poll``: ``service()`` calls ``bus.recv(0)`` up to ``rx_max_frames`` times within
   ``rx_budget_us``. No thread, no GIL contention, but the interface's parsing cost lands in
   the cycle. ``tools/bench_serial_can.py`` measures both.
@@ -63,6 +68,12 @@ PRE_OPERATIONAL = 0x7F
 STATE_NAMES = {BOOTUP: "boot-up", STOPPED: "stopped", OPERATIONAL: "operational",
                PRE_OPERATIONAL: "pre-operational"}
 
+
+# The receive thread's recv timeout, and slcan's serial port timeout with a receive thread:
+# shorter than the gap between two frames of a 1 kHz node (the fastest event timer), so an
+# empty read is found between them and its start bounds the next frame's age. The thread
+# sleeps in select meanwhile; on an idle bus it wakes this often.
+RX_WAIT_S = 0.0005
 
 # An error frame's class in the queue: its id with this bit, beyond any 29-bit id, so the
 # dispatch stays one dict lookup for data frames.
@@ -179,41 +190,60 @@ def bus_settings(options: dict[str, Any], cfg: dict[str, Any]) -> dict[str, Any]
     return settings
 
 
-class _Listener:
-    """Notifier thread side: stamp, append to the bounded deque, never block.
+class _Receiver:
+    """The receive thread: recv, stamp, append to the bounded deque, never block the cycle.
 
-    Not a ``can.Listener`` subclass: python-can is imported when a bus opens, not when this
-    module is (loading a valve config reads this module's OPTIONS). The notifier calls any
-    callable and ``on_error`` where there is one."""
+    Each frame goes on with ``empty_ns``, the start of the last recv call that found nothing
+    to return: the frame reached the interface after that moment. slcan returns None for a
+    non-frame line (a 'z' transmit ack) when the wait ran out, with frames still behind it in
+    the port: such a read counts as empty only when the port has no bytes waiting."""
 
-    def __init__(self, shared: SharedBus, priority: int) -> None:
+    def __init__(self, shared: SharedBus, bus: can.BusABC) -> None:
         self.shared = shared
-        self.priority = priority
+        self.bus = bus
+        self.port = getattr(bus, "serialPortOrig", None)  # slcan's serial port, else None
+        self.running = True
+        self.thread = threading.Thread(target=self._run, name="ehss-rt-can-rx", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def stop(self, timeout: float) -> None:
+        self.running = False
+        if self.thread is not threading.current_thread():
+            self.thread.join(timeout)
 
     def _realtime(self) -> None:
         # Drivers are opened before the loop raises its own priority, so this thread would
         # stay SCHED_OTHER and starve behind every FIFO task (the loop, a HIL server) for
-        # tens of ms. The first frame is the first chance to run code in this thread.
-        self.priority = 0
+        # tens of ms.
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.shared.rx_priority))
             self.shared.rx_sched = f"SCHED_FIFO {self.shared.rx_priority}"
         except (OSError, AttributeError) as exc:
             self.shared.rx_sched = f"not obtained: {exc}"
 
-    def __call__(self, msg: can.Message) -> None:
-        if self.priority:
-            self._realtime()
-        self.shared.enqueue(msg)
-
-    def on_error(self, exc: Exception) -> None:
+    def _run(self) -> None:
         shared = self.shared
-        if shared.error is None:
-            shared.error = f"CAN receive failed: {exc}"
-            # stop() joins the reader thread, which is this one: stop from another thread
-            notifier = shared.notifier
-            if notifier is not None:
-                threading.Thread(target=notifier.stop, daemon=True).start()
+        bus = self.bus
+        port = self.port
+        if shared.rx_priority:
+            self._realtime()
+        empty_ns = 0  # 0: no empty read yet, no bound
+        monotonic_ns = time.monotonic_ns
+        while self.running:
+            start = monotonic_ns()
+            try:
+                msg = bus.recv(RX_WAIT_S)
+                if msg is None:
+                    if port is None or port.in_waiting == 0:
+                        empty_ns = start
+                    continue
+            except Exception as exc:
+                if self.running and shared.error is None:
+                    shared.error = f"CAN receive failed: {exc}"
+                return
+            shared.enqueue(msg, empty_ns)
 
 
 class SharedBus:
@@ -221,9 +251,10 @@ class SharedBus:
         self.settings = settings
         self.key = (settings["interface"], settings["channel"])
         self.bus: can.BusABC | None = None
-        self.notifier: can.Notifier | None = None
+        self.notifier: _Receiver | None = None
         self.poll = settings["rx"] == "poll"
-        self.rx_queue: collections.deque[tuple[int, bytearray, int]] = collections.deque(
+        # (key, data, stamp_ns, the receive thread's last empty read before it: 0 = unknown)
+        self.rx_queue: collections.deque[tuple[int, bytearray, int, int]] = collections.deque(
             maxlen=settings["rx_buffer"])
         self.max_frames = settings["rx_max_frames"]
         self.budget_ns = int(settings["rx_budget_us"] * 1000)
@@ -237,7 +268,9 @@ class SharedBus:
         self.send_error: str | None = None  # the last send that failed (None after a success)
         self.last_service_ns = 0
         self._drained_ns = 0  # poll: when service() last started and then found the bus empty
-        self.rx_after_ns = 0  # the previous such time, for the frames of this call (0: unknown)
+        # the earliest time the frame being handed over can have reached the interface (poll:
+        # the previous empty service(); notifier: the thread's empty read before it; 0: unknown)
+        self.rx_after_ns = 0
         self._wall_offset_ns = time.time_ns() - time.monotonic_ns()
         self._messages: dict[int, can.Message] = {}
         self.rx_frames = 0
@@ -258,15 +291,15 @@ class SharedBus:
             kwargs["tty_baudrate"] = s["slcan"]["tty_baudrate"]
             kwargs["sleep_after_open"] = s["slcan"]["sleep_after_open_s"]
             # poll: a zero serial timeout, or recv(0) would still wait 1 ms in read(1) when
-            # nothing is there; the notifier thread keeps python-can's 1 ms so it sleeps in
-            # select between bytes instead of spinning
-            kwargs["timeout"] = 0.0 if self.poll else 0.001
+            # nothing is there; the receive thread sleeps in select between bytes, but for
+            # less than a frame gap so that it sees the port empty (RX_WAIT_S)
+            kwargs["timeout"] = 0.0 if self.poll else RX_WAIT_S
         self.bus = can.Bus(interface=s["interface"], channel=s["channel"], **kwargs)
         self.error = None
         self.health.reset()
         if not self.poll:
-            self.notifier = can.Notifier(self.bus, [_Listener(self, self.rx_priority)],
-                                         timeout=0.05)
+            self.notifier = _Receiver(self, self.bus)
+            self.notifier.start()
 
     def close(self) -> None:
         if self.notifier is not None:
@@ -301,8 +334,9 @@ class SharedBus:
             return -1
         return msg.arbitration_id
 
-    def enqueue(self, msg: can.Message) -> None:
-        """Notifier side: classify, stamp, append to the bounded deque; never blocks.
+    def enqueue(self, msg: can.Message, after_ns: int = 0) -> None:
+        """Receive thread side: classify, stamp, append to the bounded deque; never blocks.
+        ``after_ns``: the earliest time the frame can have reached the interface (0: unknown).
 
         Also how a test or the fault matrix hands the bus a frame its interface cannot carry
         (SLCAN has no error frames): the same path a received frame takes."""
@@ -312,7 +346,7 @@ class SharedBus:
         q = self.rx_queue
         if len(q) == q.maxlen:
             self.rx_overflows += 1
-        q.append((key, msg.data, self.stamp_of(msg)))
+        q.append((key, msg.data, self.stamp_of(msg), after_ns))
 
     def _dispatch_other(self, key: int, data: bytearray) -> None:
         if key & ERROR_KEY:
@@ -338,12 +372,11 @@ class SharedBus:
         self.last_service_ns = start
         handlers = self.handlers
         n = 0
-        # poll: a frame seen now reached the interface after the last call that found it
-        # empty; the handlers date their values no earlier than that (device_clock.py)
-        self.rx_after_ns = self._drained_ns
         q = self.rx_queue
-        while q:  # bounded by the deque's length (the notifier, or enqueue())
-            can_id, data, stamp = q.popleft()
+        while q:  # bounded by the deque's length (the receive thread, or enqueue())
+            can_id, data, stamp, after = q.popleft()
+            # the handlers date their values no earlier than this bound (device_clock.py)
+            self.rx_after_ns = after
             handler = handlers.get(can_id)
             if handler is not None:
                 handler(data, stamp)
@@ -353,6 +386,8 @@ class SharedBus:
         if not self.poll:
             self.rx_frames += n
             return n
+        # poll: a frame seen now reached the interface after the last call that found it empty
+        self.rx_after_ns = self._drained_ns
         bus = self.bus
         if bus is None or self.error is not None:
             return 0

@@ -14,10 +14,11 @@ Watched every cycle, never blocking (reception: :mod:`drivers.can_bus`):
   with it its PDO configuration and NMT state. FAULT, latched until the driver is reopened;
 * the bus health from error frames (:class:`drivers.can_bus.BusHealth`): error passive or
   bus off is a FAULT with that reason;
-* ``rx = "poll"``: each PDO is dated between the previous empty poll and its sighting, by
-  counting event-timer periods (drivers/device_clock.py): a backlog drained after a stall is
-  dated as old as the count says, never pulled fresh; more PDOs than periods passed is a
-  FAULT (a node sending faster than configured cannot be dated), latched until reopened.
+* each PDO is dated between the previous empty read (``rx = "poll"``: the cycle's; notifier:
+  the receive thread's) and its sighting, by counting event-timer periods
+  (drivers/device_clock.py): a backlog drained after a stall is dated as old as the count
+  says, never pulled fresh; more PDOs than periods passed is a FAULT (a node sending faster
+  than configured cannot be dated), latched until reopened.
 
 Only standard-id data frames of the configured COB-IDs are read (drivers/can_bus.py).
 """
@@ -113,8 +114,9 @@ class CanPositionSensor(Driver):
         # periods later than counted restarts the estimate at the sighting. Counting on over a
         # loss would date the value up to fault_after_ms too early, and the supervisor, which
         # takes speed over the samples' own stamps, would see the whole gap's travel as a spike.
-        # With rx = "poll" the previous empty poll bounds each value (device_clock.py): the
-        # stamp is pulled toward its sighting only while that bound is within stale_after_ms
+        # The previous empty read (the cycle's poll, or the receive thread's) bounds each value
+        # (device_clock.py): the stamp is pulled toward its sighting only while that bound is
+        # within stale_after_ms
         self.clock = DeviceClock(period_ns, min(self.fault_ns, 2 * period_ns), self.stale_ns)
         self.send_slack_ns = min(period_ns, 5_000_000)
         self.shared: can_bus.SharedBus | None = None
@@ -205,8 +207,8 @@ class CanPositionSensor(Driver):
         self.pdos += 1
         sample = self.sample
         sample.position_m = self.unpack_from(data, self.offset)[0] * self.scale + self.offset_m
-        # rx = "poll": no value seen now can be older than the previous empty poll allows
-        # (one period of slack for the node's own send latency); a notifier gives no bound
+        # no value seen now can be older than the previous empty read allows (one period of
+        # slack for the node's own send latency); 0 until the bus was first seen empty
         after = self.shared.rx_after_ns if self.shared is not None else 0
         sample.stamp_ns = self.clock.stamp(stamp_ns, 1, 0,
                                            after - self.send_slack_ns if after else 0)

@@ -14,15 +14,16 @@ sighting each time so that a device clock a little slower than nominal does not 
 stamps drift early.
 
 Where the driver also knows the *earliest* time a value can have been taken (a serial port
-drained empty at the previous cycle: whatever arrives now was sent after that), the pull
+drained empty at the previous cycle, or a CAN receive thread's last empty read: whatever
+arrives now was sent after that), the pull
 toward the sighting is made only while that bound lies within ``pull_within_ns`` of the
 sighting (the driver's stale limit): a value seen long after the bound -- a backlog drained
 after a stall, over one cycle or several -- may be as old as the bound, and a sighting says
 nothing about it, so it is dated by counting alone, never pulled fresh. And an 8-bit
 counter's wrap is resolved toward the oldest time that is consistent with both bounds, never
 toward the sighting: a value whose age cannot be known is dated as old as it may be, so a
-backlog is never reported fresh. Without that bound (CAN through a notifier thread) a sighting
-far later than predicted starts the estimate over from it.
+backlog is never reported fresh. Without that bound (before the bus was first seen empty) a
+sighting far later than predicted starts the estimate over from it.
 
 The same two bounds catch a device that converts faster than its configured period (a board
 streaming at 2 kHz read as 1 kHz): counted from the first bounded value on, the periods that

@@ -228,3 +228,39 @@ def test_fuzz_a_device_10_percent_fast_or_more_is_found(
     excess_ns = elapsed_ns * (1.0 / factor - 1.0) - 0.03 * elapsed_ns / factor
     if excess_ns > 40 * P_NS:
         assert clock.too_fast
+
+
+def _hold_the_gil(n: int) -> None:
+    """One C call that keeps the GIL throughout (sum over a range never releases it): the
+    receive thread cannot parse while the node keeps streaming into the pty."""
+    sum(range(n))
+
+
+def test_can_notifier_slcan_backlog_after_the_gil_was_held_is_never_dated_fresh(
+        slcan_node: SlcanNode) -> None:
+    """rx = "notifier" on slcan, which stamps a frame when python-can parses it: the receive
+    thread is kept from the GIL (about a second here) while the node streams at 1 kHz, then
+    parses the backlog in a burst. Before: the device clock started over at each late
+    sighting, and values 3.7-7.2 ms old came out OK with ages of 0.05-2.3 ms (one 3.3 ms old
+    value even without holding the GIL). Every OK value, before and after, is held to its
+    true age."""
+    opts = _can_options(slcan_node.path)
+    opts["rx"] = "notifier"
+    with CanPositionSensor(opts, {}) as sensor:
+        statuses_before = []
+        for _ in range(300):
+            s = sensor.read()
+            statuses_before.append(s.status)
+            if s.status == OK:
+                _held_to_true_age(s, round(s.position_m * 1e6), slcan_node.taken)
+            time.sleep(0.001)
+        assert OK in statuses_before
+        _hold_the_gil(2 * 10**7)
+        statuses = []
+        for _ in range(1000):
+            s = sensor.read()
+            statuses.append(s.status)
+            if s.status == OK:
+                _held_to_true_age(s, round(s.position_m * 1e6), slcan_node.taken)
+            time.sleep(0.001)
+        assert OK in statuses[-100:]  # and it recovers once the backlog is parsed
