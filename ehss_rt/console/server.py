@@ -48,6 +48,7 @@ from ehss_rt.core.mailbox import (
     REFUSED_NO_BASE,
     REFUSED_STATE,
     REFUSED_TARGET,
+    LiveValuesStalled,
     MailboxClient,
 )
 from ehss_rt.core.recorder import read_events
@@ -293,7 +294,10 @@ class Console:
                 return _error(429, "too many requests: slow down")
         # the page and its static files are constant: never limited, so a flood cannot keep
         # the operator from loading the page
-        return await handler(request)
+        try:
+            return await handler(request)
+        except LiveValuesStalled as exc:  # the loop is stopped mid-publish: not our error
+            return _error(503, str(exc))
 
     def _authenticate(self, request: web.Request) -> tuple[str, web.Response | None]:
         """(who, refusal): the token, and nothing else (a stop passes here only)."""

@@ -50,6 +50,7 @@ import os
 import secrets
 import struct
 import sys
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing import resource_tracker, shared_memory
@@ -417,6 +418,16 @@ class Mailbox:
         _unlink(self.name)
 
 
+# The loop rewrites its live values in microseconds; a rewrite still open after this long
+# means the loop was stopped or descheduled inside it (SIGSTOP, a stalled VM), and a reader
+# gives up rather than hold the console's event loop.
+LIVE_READ_TIMEOUT_S = 0.05
+
+
+class LiveValuesStalled(TimeoutError):
+    """The loop's live values cannot be read consistently now."""
+
+
 class MailboxClient:
     """The console's end: writes requests, reads acks and the loop's status fields."""
 
@@ -460,16 +471,22 @@ class MailboxClient:
                 "live": live}
 
     def live_values(self, n: int) -> list[float]:
-        """The first ``n`` tunables' values as the loop uses them now (a consistent set)."""
+        """The first ``n`` tunables' values as the loop uses them now (a consistent set);
+        :class:`LiveValuesStalled` when the loop stays inside a rewrite (stopped or stalled
+        mid-publish): the caller answers that, it never spins on."""
         buf = self.buf
-        for _ in range(100_000):
+        deadline = time.monotonic() + LIVE_READ_TIMEOUT_S
+        while True:
             before = _U64.unpack_from(buf, LIVE_SEQ)[0]
             if before % 2 == 0:
                 values = [_F64.unpack_from(buf, LIVE + 8 * j)[0] for j in range(n)]
                 if _U64.unpack_from(buf, LIVE_SEQ)[0] == before:
                     return values
+            if time.monotonic() > deadline:
+                raise LiveValuesStalled(
+                    f"the loop has been inside an update of its live values for more than "
+                    f"{LIVE_READ_TIMEOUT_S * 1e3:.0f} ms (stopped or stalled mid-publish)")
             os.sched_yield()  # the loop is inside its rewrite: a few microseconds
-        raise TimeoutError("the loop stopped inside an update of its live values")
 
     def loop_status(self) -> dict[str, Any]:
         buf = self.buf

@@ -164,3 +164,51 @@ def test_a_reference_change_before_enable_cannot_slip_past_the_limits(live_run):
     assert summary.get("trip") in (None, {}), summary
     assert _applied(run, "reference.amplitude_m") == []
     assert _applied(run, "safety.position_max_m") == []
+
+
+def _mailbox_address(pid: int) -> int:
+    """Where the loop maps its mailbox: the one 4096-byte shared block under /dev/shm (the
+    block's size and layout are in the docstring of ehss_rt/core/mailbox.py; the loop unlinks
+    the name once the console has attached, so the block is reached through /proc/PID/mem)."""
+    found = []
+    with open(f"/proc/{pid}/maps") as f:
+        for line in f:
+            fields = line.split(maxsplit=5)
+            if len(fields) == 6 and fields[5].startswith("/dev/shm/"):
+                lo, hi = (int(x, 16) for x in fields[0].split("-"))
+                if hi - lo == 4096:
+                    found.append(lo)
+    assert len(found) == 1, found
+    return found[0]
+
+
+def test_a_loop_stopped_inside_a_publish_gets_503_with_the_reason(live_run):
+    """The loop is stopped inside a publish of its live values: played by writing an odd
+    sequence number at byte 3072 (live_seq, "odd while the loop rewrites the values below")
+    by hand, into the loop's own mapping. A read of the parameters answers 503 naming the
+    stalled update instead of spinning (before: 500 after 100 000 yields); once the number
+    is even again, 200."""
+    import struct
+
+    run = live_run(clock="real", rate_hz=200.0)
+    run.wait_for(lambda s: s["state"] == "running", what="running")
+    live_seq = _mailbox_address(run.proc.pid) + 3072
+    with open(f"/proc/{run.proc.pid}/mem", "r+b", buffering=0) as mem:
+        mem.seek(live_seq)
+        seq = struct.unpack("=Q", mem.read(8))[0]
+        assert seq % 2 == 0
+        mem.seek(live_seq)
+        mem.write(struct.pack("=Q", seq + 1))
+        parts = urlsplit(run.url)
+        conn = http.client.HTTPConnection(parts.hostname, parts.port, timeout=30)
+        try:
+            conn.request("GET", "/api/params")
+            r = conn.getresponse()
+            status, raw = r.status, r.read()
+        finally:
+            conn.close()
+        mem.seek(live_seq)
+        mem.write(struct.pack("=Q", seq + 2))
+    assert status == 503, (status, raw)
+    assert "inside an update of its live values" in json.loads(raw)["error"], raw
+    assert U_MAX in _get(run.url, "/api/params")["params"]

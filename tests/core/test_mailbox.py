@@ -197,3 +197,19 @@ def test_the_loop_keeps_an_open_lower_bound_open(tmp_path):
     finally:
         rec.close()
         box.close()
+
+
+def test_live_values_give_up_on_a_publish_left_open(audited):
+    """An odd live_seq (byte 3072, the layout in the mailbox's docstring) written by hand, as
+    a loop stopped mid-publish leaves it: the reader raises LiveValuesStalled (a
+    TimeoutError) instead of spinning; even again, the values read."""
+    from ehss_rt.core.mailbox import LiveValuesStalled
+
+    values = {"safety.u_max_v": 10.0, "gain": 1.0}
+    box, client, _ = audited(values, {})
+    seq = struct.unpack_from("=Q", box.buf, 3072)[0]
+    struct.pack_into("=Q", box.buf, 3072, seq + 1)
+    with pytest.raises(LiveValuesStalled, match="inside an update of its live values"):
+        client.live_values(2)
+    struct.pack_into("=Q", box.buf, 3072, seq + 2)
+    assert client.live_values(2) == [10.0, 1.0]
