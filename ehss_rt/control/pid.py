@@ -105,17 +105,19 @@ class Pid:
                   kd: float | None = None, tf_s: float | None = None) -> None:
         """New gains from the next step on (live tuning). Bumpless in the integral term: the
         stored integral is rescaled by ki_old / ki_new so ki * integral is continuous (a new
-        kp or kd still moves u by its own term, which has no state to absorb it)."""
+        kp or kd still moves u by its own term, which has no state to absorb it); a ki too
+        small for that in a float restarts the integral, as ki = 0 does."""
         for name, val in (("kp", kp), ("ki", ki), ("kd", kd)):
             if val is not None and not (isfinite(val) and val >= 0.0):
                 raise ValueError(f"{name} must be finite and >= 0, got {val}")
         if tf_s is not None and not (isfinite(tf_s) and tf_s > 0.0):
             raise ValueError(f"tf_s must be > 0, got {tf_s}")
         if ki is not None:
-            if ki > 0.0:
-                self.integral *= self.ki / float(ki)
-            else:
-                self.integral = 0.0
+            scaled = self.integral * (self.ki / float(ki)) if ki > 0.0 else 0.0
+            # a ki so small (1e-320, or 1e-305 after 1e4) that ki_old / ki overflows cannot
+            # carry the integral term in a float: it acts as ki = 0 at the switch (the
+            # integral restarts from 0), never an infinite or NaN integral
+            self.integral = scaled if isfinite(scaled) else 0.0
             self.ki = float(ki)
         if kp is not None:
             self.kp = float(kp)

@@ -133,3 +133,25 @@ def test_set_gains_keeps_the_integral_term_and_is_checked() -> None:
         with pytest.raises(ValueError, match=words):
             c.set_gains(**bad)
     assert (c.kp, c.ki, c.kd, c.tf_s) == (1.0, 0.0, 2.0, 0.05)
+
+
+@pytest.mark.parametrize("tiny_ki", [1e-320, 5e-324, 1e-305])
+@pytest.mark.parametrize("ki_before", [2.0, 1e4])
+def test_a_near_zero_ki_never_makes_the_integral_non_finite(ki_before: float,
+                                                           tiny_ki: float) -> None:
+    """The console's range for ki is [0, 1e4]: a subnormal ki (1e-320, the smallest 5e-324)
+    or a normal one whose ratio to the old one overflows (1e4 / 1e-305 = 1e309) made
+    ki_old / ki infinite, and the integral infinite (or NaN from 0 * inf on a fresh law). The
+    integral term cannot be carried then; the integral restarts as with ki = 0, and every
+    output stays finite, also after switching back."""
+    for warm in (0, 100):  # a fresh law (integral 0) and one with an integral
+        c = Pid(kp=10.0, ki=ki_before, kd=0.0, dt_s=1e-3)
+        for _ in range(warm):
+            c.step(0.1, 0.05)
+        c.set_gains(ki=tiny_ki)
+        assert math.isfinite(c.integral)
+        for _ in range(10):
+            assert math.isfinite(c.step(0.1, 0.05))
+        c.set_gains(ki=ki_before)
+        assert math.isfinite(c.integral)
+        assert math.isfinite(c.step(0.1, 0.05))
