@@ -679,3 +679,14 @@ def test_an_unconfirmed_safe_says_why_from_what_the_driver_offers():
     faulted.safe = lambda: False  # refused without a safe_reason: the fault is the reason
     sup.overrun(0, 0.0, "late")
     assert sup.trip.valve_safe_confirmed is False and sup.trip.valve_safe_reason == "link down"
+
+
+def test_a_non_finite_command_in_the_last_cycle_of_a_stop_ramp_is_still_a_trip():
+    """The trip, not the stop's end, is what that cycle leaves: state TRIPPED and the
+    recording's tail still to run (a stop would end the run with no tail)."""
+    sup, valve, sample, k, x = live_at_two_volts(stop_ramp_s=0.0, tail_s=0.003)
+    sup.request_stop()
+    sample.set(x + 1e-6, k * 1_000_000, OK, "")
+    assert sup.check(k, 0.0, sample, math.nan) == 0.0
+    assert sup.state == TRIPPED and sup.trip.kind == "not_finite" and sup.cycles_left == 3
+    assert valve.safe_calls == 1
