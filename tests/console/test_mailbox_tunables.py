@@ -501,3 +501,34 @@ def test_the_live_gain_setters_are_bumpless_through_their_bindings():
     assert (law.diff.L, law.diff.z, law.diff.lam) == (4.0, z, 3.0)  # lambda = 1.5 sqrt(L)
     with pytest.raises(ValueError, match=r"k1=-1\.0"):
         b["controller.sta.k1"].set(-1.0, 0.0)  # the law is its own last judge
+
+
+# Each gain's unit (from its equation: Eq. 38 u = -k1 |s|^(1/2) sgn(s) + v with s in m and u in
+# V gives k1 in V/m^0.5, v' = -k2 sgn(s) gives k2 in V/s) and its live-tuning window (the
+# module's docstring: wide enough for any sensible gain, narrow enough to refuse a typo).
+GAIN_ROWS = {
+    "controller.sta.k1": ("V/m^0.5", 0.0, 100.0, False),
+    "controller.sta.k2": ("V/s", 0.0, 100.0, False),
+    "controller.do.b0": ("m/s/V", 1e-5, 1.0, True),
+    "controller.do.w_q_rad_s": ("rad/s", 1e-3, 100.0, True),
+    "controller.differentiator.L": ("m/s^2", 1e-6, 1000.0, True),
+    "controller.ntsm.k3": ("V/m^0.5", 0.0, 100.0, False),
+    "controller.ntsm.k4": ("V/s", 0.0, 100.0, False),
+    "controller.ntsm.beta1": ("s^(5/3)/m^(2/3)", 0.0, 100.0, False),
+    "controller.pid.kp": ("V/m", 0.0, 10000.0, False),
+    "controller.pid.ki": ("V/(m s)", 0.0, 10000.0, False),
+    "controller.pid.kd": ("V s/m", 0.0, 1000.0, False),
+    "controller.pid.tf_s": ("s", 1e-5, 1.0, True),
+}
+
+
+@pytest.mark.parametrize("kind", ["sta", "sta_do", "ntsm", "pid"])
+def test_each_gain_has_its_unit_and_live_window(kind):
+    ts = _declared(f'controller.kind="{kind}"')
+    for name, t in ts.items():
+        if name.startswith("controller."):
+            assert (t.unit, t.min, t.max, t.min_exclusive) == GAIN_ROWS[name], name
+            assert t.tighten == "" and t.doc, name
+    eq = {"sta": "Eq. 38", "sta_do": "Eq. 38", "ntsm": "Eq. 44", "pid": None}[kind]
+    if eq:
+        assert any(eq in t.doc for t in ts.values())
