@@ -532,3 +532,74 @@ def test_each_gain_has_its_unit_and_live_window(kind):
     eq = {"sta": "Eq. 38", "sta_do": "Eq. 38", "ntsm": "Eq. 44", "pid": None}[kind]
     if eq:
         assert any(eq in t.doc for t in ts.values())
+
+
+def test_a_reference_tunable_s_doc_is_the_schema_s_unless_it_says_more():
+    from ehss_rt.config import REFERENCE
+
+    ts = _declared('reference.kind="step"')
+    assert ts["reference.offset_m"].doc == REFERENCE["offset_m"].doc
+    assert ts["reference.amplitude_m"].doc == (
+        "step target (from the base), pulse / sine amplitude")
+
+
+def test_check_changes_messages_cut_a_long_name_and_omit_an_empty_unit():
+    from ehss_rt.console.tunables import Tunable
+
+    ts, live = _tunables()
+    with pytest.raises(ChangeError, match=rf"^unknown parameter '{'n' * 60}' \(tunable: "):
+        check_changes({"n" * 80: 1.0}, ts, live)
+    bare = {"x": Tunable("x", "", 0.0, 1.0, "a unitless value")}
+    with pytest.raises(ChangeError, match=r"^x: 2\.0 out of range: must be <= 1\.0$"):
+        check_changes({"x": 2.0}, bare, {})
+
+
+def test_position_limits_may_not_meet_nor_put_the_load_on_a_limit():
+    ts, live = _tunables()
+    with pytest.raises(ChangeError, match=r"must stay below"):
+        check_changes({"safety.position_min_m": 0.2, "safety.position_max_m": 0.2}, ts, live)
+    with pytest.raises(ChangeError, match=r"would not contain the load \(at 0\.2000 m\)"):
+        check_changes({"safety.position_max_m": 0.2}, ts, live, position_m=0.2)
+    with pytest.raises(ChangeError, match=r"would not contain the load \(at 0\.0500 m\)"):
+        check_changes({"safety.position_min_m": 0.05}, ts, live, position_m=0.05)
+
+
+def test_a_binding_carries_the_tunable_s_range_for_the_loop_to_judge():
+    from ehss_rt.console.tunables import bind
+
+    ts = _declared()
+    (b,) = bind([ts["safety.position_max_m"]], None, None, object(), None)
+    assert (b.name, b.lo, b.hi) == ("safety.position_max_m", 0.0, 0.295)
+
+
+def test_a_frequency_change_through_its_binding_keeps_the_phase_at_the_sine_s_own_time():
+    """The loop enabled at 0.5 s, so its t = 0.8 s is the reference's tau = 0.3 s; the sine
+    started at 0.1 s. After 0.5 Hz -> 2 Hz the value at tau is unchanged and the new
+    frequency shows 0.25 s later: omega_new (tau' - start_new) with start_new from
+    omega_old (tau - 0.1) = omega_new (tau - start_new)."""
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import bind
+
+    ts = _declared('reference.kind="sine"', "reference.period_s=2.0")
+    ref = Sine(0.01, 2.0, 0.0, 0.1)
+    ref.base_m = 0.1
+    (b,) = bind([ts["reference.frequency_hz"]], None, ref, None,
+                SimpleNamespace(t_enable_s=0.5))
+    before = ref.at(0.3)
+    b.set(2.0, 0.8)
+    assert b.get() == pytest.approx(2.0) and ref.omega == pytest.approx(4 * math.pi)
+    assert ref.at(0.3) == pytest.approx(before, abs=1e-15)
+    start_new = 0.3 - math.pi * (0.3 - 0.1) / (4 * math.pi)
+    assert ref.start_s == pytest.approx(start_new)
+    assert ref.at(0.55) == pytest.approx(0.1 + 0.01 * math.sin(4 * math.pi * (0.55 - start_new)))
+
+
+def test_a_live_command_limit_passes_over_a_law_without_its_own_limit():
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import _tighten_command_limit
+
+    law, sup = SimpleNamespace(), SimpleNamespace(u_max=10.0)  # e.g. an open-loop test law
+    _tighten_command_limit(law, sup, 5.0)
+    assert sup.u_max == 5.0 and not hasattr(law, "u_max_v")
