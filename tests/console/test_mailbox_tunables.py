@@ -603,3 +603,41 @@ def test_a_live_command_limit_passes_over_a_law_without_its_own_limit():
     law, sup = SimpleNamespace(), SimpleNamespace(u_max=10.0)  # e.g. an open-loop test law
     _tighten_command_limit(law, sup, 5.0)
     assert sup.u_max == 5.0 and not hasattr(law, "u_max_v")
+
+
+@pytest.mark.parametrize("fixed", ["lambda=3.0", "alpha=1.1"])
+def test_a_differentiator_with_either_gain_fixed_offers_no_bound(fixed):
+    """L sets lambda and alpha (1.5 sqrt(L), 1.1 L) only where they are not given: with
+    either one fixed, changing L would move only the other, so L is not offered."""
+    assert "controller.differentiator.L" not in _declared(
+        'controller.kind="ntsm"', f"controller.differentiator.{fixed}")
+
+
+def test_the_pulse_and_sine_offer_their_amplitude_and_the_sine_its_frequency_in_hz():
+    ts = _declared('reference.kind="pulse"')
+    assert (ts["reference.amplitude_m"].min, ts["reference.amplitude_m"].max) == (-0.3, 0.3)
+    ts, live = _declared('reference.kind="sine"', "reference.period_s=2.0"), {}
+    f = ts["reference.frequency_hz"]
+    assert (f.unit, f.min_exclusive, f.doc) == ("Hz", False, "sine frequency (saved as period_s)")
+    assert check_changes({"reference.frequency_hz": 1e-3}, ts, live) == {
+        "reference.frequency_hz": 1e-3}  # the bound itself is allowed
+    ramp = _declared('reference.kind="ramp"')["reference.amplitude_m"]
+    assert ramp.doc == "ramp travel (a bound on |travel|)"
+
+
+def test_the_safety_tunables_carry_the_schema_s_docs():
+    from ehss_rt.config import SAFETY
+
+    ts = _declared()
+    for key in ("u_max_v", "position_min_m", "position_max_m", "velocity_max_mps"):
+        assert ts[f"safety.{key}"].doc == SAFETY[key].doc, key
+
+
+def test_each_gain_that_has_an_equation_cites_it():
+    cites = {name: t.doc for kind in ("sta_do", "ntsm") for name, t in
+             _declared(f'controller.kind="{kind}"').items() if name.startswith("controller.")}
+    eq = {"controller.sta.k1": 38, "controller.sta.k2": 38, "controller.ntsm.k3": 44,
+          "controller.ntsm.k4": 44, "controller.ntsm.beta1": 43,
+          "controller.differentiator.L": 40}
+    for name, number in eq.items():
+        assert cites[name].endswith(f" (Eq. {number})"), name
