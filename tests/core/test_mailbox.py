@@ -228,3 +228,38 @@ def test_without_a_console_the_poll_never_changes():
     assert bytes(null.view) == b"\x00" and null.service(5, 0.0, TRIPPED) == (0, TRIPPED)
     null.started(1, 2)
     null.close()
+
+
+def test_a_setter_gets_the_cycle_s_time_and_a_supervisor_may_have_no_trip():
+    times: list[float] = []
+    sup = type("Bare", (), {"state": RUNNING})()  # no ``trip`` attribute at all
+    box = Mailbox([Binding("a", 0.0, 1.0, lambda: 0.0, lambda v, t: times.append(t))], sup,
+                  lambda e: None)
+    try:
+        box.buf[REQ_SEQ] = 0
+        struct.pack_into("=dd", box.buf, ENTRIES, 0.0, 0.5)
+        struct.pack_into("=Q", box.buf, REQ_N, 1)
+        box.buf[REQ_SEQ] = 1
+        box.service(12, 0.012, RUNNING)
+        assert times == [0.012]
+        sup.state = DONE
+        assert box.service(13, 0.013, DONE) == (1, DONE)
+        assert struct.unpack_from("=Q", box.buf, TRIP_LEN)[0] == 0
+    finally:
+        box.close()
+
+
+def test_the_client_reads_each_field_from_its_own_offset(mb):
+    client = MailboxClient(mb.box.name)
+    try:
+        for _ in range(2):
+            seq = client.submit([(0, 2.0)] * 32, "op")  # 32 entries: the most allowed
+            mb.box.service(4, 0.004, RUNNING)
+        assert seq == 2 and client.ack(1)["status"] == APPLIED  # status 1, not seq 2
+        assert client.loop_status()["state"] == RUNNING
+        mb.sup.state, mb.sup.trip = TRIPPED, "x" + "é" * 300  # cut inside a character
+        mb.box.service(5, 0.005, TRIPPED)
+        assert client.loop_status()["trip"] == "x" + "é" * 255 + "\ufffd"
+    finally:
+        client.close()
+
