@@ -595,3 +595,143 @@ def test_the_live_gain_setters_are_bumpless_through_their_bindings():
     assert (law.diff.L, law.diff.z, law.diff.lam) == (4.0, z, 3.0)  # lambda = 1.5 sqrt(L)
     with pytest.raises(ValueError, match=r"k1=-1\.0"):
         b["controller.sta.k1"].set(-1.0, 0.0)  # the law is its own last judge
+
+
+# Each gain's unit (from its equation: Eq. 38 u = -k1 |s|^(1/2) sgn(s) + v with s in m and u in
+# V gives k1 in V/m^0.5, v' = -k2 sgn(s) gives k2 in V/s) and its live-tuning window (the
+# module's docstring: wide enough for any sensible gain, narrow enough to refuse a typo).
+GAIN_ROWS = {
+    "controller.sta.k1": ("V/m^0.5", 0.0, 100.0, False),
+    "controller.sta.k2": ("V/s", 0.0, 100.0, False),
+    "controller.do.b0": ("m/s/V", 1e-5, 1.0, True),
+    "controller.do.w_q_rad_s": ("rad/s", 1e-3, 100.0, True),
+    "controller.differentiator.L": ("m/s^2", 1e-6, 1000.0, True),
+    "controller.ntsm.k3": ("V/m^0.5", 0.0, 100.0, False),
+    "controller.ntsm.k4": ("V/s", 0.0, 100.0, False),
+    "controller.ntsm.beta1": ("s^(5/3)/m^(2/3)", 0.0, 100.0, False),
+    "controller.pid.kp": ("V/m", 0.0, 10000.0, False),
+    "controller.pid.ki": ("V/(m s)", 0.0, 10000.0, False),
+    "controller.pid.kd": ("V s/m", 0.0, 1000.0, False),
+    "controller.pid.tf_s": ("s", 1e-5, 1.0, True),
+}
+
+
+@pytest.mark.parametrize("kind", ["sta", "sta_do", "ntsm", "pid"])
+def test_each_gain_has_its_unit_and_live_window(kind):
+    ts = _declared(f'controller.kind="{kind}"')
+    for name, t in ts.items():
+        if name.startswith("controller."):
+            assert (t.unit, t.min, t.max, t.min_exclusive) == GAIN_ROWS[name], name
+            assert t.tighten == "" and t.doc, name
+    eq = {"sta": "Eq. 38", "sta_do": "Eq. 38", "ntsm": "Eq. 44", "pid": None}[kind]
+    if eq:
+        assert any(eq in t.doc for t in ts.values())
+
+
+def test_a_reference_tunable_s_doc_is_the_schema_s_unless_it_says_more():
+    from ehss_rt.config import REFERENCE
+
+    ts = _declared('reference.kind="step"')
+    assert ts["reference.offset_m"].doc == REFERENCE["offset_m"].doc
+    assert ts["reference.amplitude_m"].doc == (
+        "step target (from the base), pulse / sine amplitude")
+
+
+def test_check_changes_messages_cut_a_long_name_and_omit_an_empty_unit():
+    from ehss_rt.console.tunables import Tunable
+
+    ts, live = _tunables()
+    with pytest.raises(ChangeError, match=rf"^unknown parameter '{'n' * 60}' \(tunable: "):
+        check_changes({"n" * 80: 1.0}, ts, live)
+    bare = {"x": Tunable("x", "", 0.0, 1.0, "a unitless value")}
+    with pytest.raises(ChangeError, match=r"^x: 2\.0 out of range: must be <= 1\.0$"):
+        check_changes({"x": 2.0}, bare, {})
+
+
+def test_position_limits_may_not_meet_nor_put_the_load_on_a_limit():
+    ts, live = _tunables()
+    with pytest.raises(ChangeError, match=r"must stay below"):
+        check_changes({"safety.position_min_m": 0.2, "safety.position_max_m": 0.2}, ts, live)
+    with pytest.raises(ChangeError, match=r"would not contain the load \(at 0\.2000 m\)"):
+        check_changes({"safety.position_max_m": 0.2}, ts, live, position_m=0.2)
+    with pytest.raises(ChangeError, match=r"would not contain the load \(at 0\.0500 m\)"):
+        check_changes({"safety.position_min_m": 0.05}, ts, live, position_m=0.05)
+
+
+def test_a_binding_carries_the_tunable_s_range_for_the_loop_to_judge():
+    from ehss_rt.console.tunables import bind
+
+    ts = _declared()
+    (b,) = bind([ts["safety.position_max_m"]], None, None, object(), None)
+    assert (b.name, b.lo, b.hi) == ("safety.position_max_m", 0.0, 0.295)
+
+
+def test_a_frequency_change_through_its_binding_keeps_the_phase_at_the_sine_s_own_time():
+    """The loop enabled at 0.5 s, so its t = 0.8 s is the reference's tau = 0.3 s; the sine
+    started at 0.1 s. After 0.5 Hz -> 2 Hz the value at tau is unchanged and the new
+    frequency shows 0.25 s later: omega_new (tau' - start_new) with start_new from
+    omega_old (tau - 0.1) = omega_new (tau - start_new)."""
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import bind
+
+    ts = _declared('reference.kind="sine"', "reference.period_s=2.0")
+    ref = Sine(0.01, 2.0, 0.0, 0.1)
+    ref.base_m = 0.1
+    (b,) = bind([ts["reference.frequency_hz"]], None, ref, None,
+                SimpleNamespace(t_enable_s=0.5))
+    before = ref.at(0.3)
+    b.set(2.0, 0.8)
+    assert b.get() == pytest.approx(2.0) and ref.omega == pytest.approx(4 * math.pi)
+    assert ref.at(0.3) == pytest.approx(before, abs=1e-15)
+    start_new = 0.3 - math.pi * (0.3 - 0.1) / (4 * math.pi)
+    assert ref.start_s == pytest.approx(start_new)
+    assert ref.at(0.55) == pytest.approx(0.1 + 0.01 * math.sin(4 * math.pi * (0.55 - start_new)))
+
+
+def test_a_live_command_limit_passes_over_a_law_without_its_own_limit():
+    from types import SimpleNamespace
+
+    from ehss_rt.console.tunables import _tighten_command_limit
+
+    law, sup = SimpleNamespace(), SimpleNamespace(u_max=10.0)  # e.g. an open-loop test law
+    _tighten_command_limit(law, sup, 5.0)
+    assert sup.u_max == 5.0 and not hasattr(law, "u_max_v")
+
+
+@pytest.mark.parametrize("fixed", ["lambda=3.0", "alpha=1.1"])
+def test_a_differentiator_with_either_gain_fixed_offers_no_bound(fixed):
+    """L sets lambda and alpha (1.5 sqrt(L), 1.1 L) only where they are not given: with
+    either one fixed, changing L would move only the other, so L is not offered."""
+    assert "controller.differentiator.L" not in _declared(
+        'controller.kind="ntsm"', f"controller.differentiator.{fixed}")
+
+
+def test_the_pulse_and_sine_offer_their_amplitude_and_the_sine_its_frequency_in_hz():
+    ts = _declared('reference.kind="pulse"')
+    assert (ts["reference.amplitude_m"].min, ts["reference.amplitude_m"].max) == (-0.3, 0.3)
+    ts, live = _declared('reference.kind="sine"', "reference.period_s=2.0"), {}
+    f = ts["reference.frequency_hz"]
+    assert (f.unit, f.min_exclusive, f.doc) == ("Hz", False, "sine frequency (saved as period_s)")
+    assert check_changes({"reference.frequency_hz": 1e-3}, ts, live) == {
+        "reference.frequency_hz": 1e-3}  # the bound itself is allowed
+    ramp = _declared('reference.kind="ramp"')["reference.amplitude_m"]
+    assert ramp.doc == "ramp travel (a bound on |travel|)"
+
+
+def test_the_safety_tunables_carry_the_schema_s_docs():
+    from ehss_rt.config import SAFETY
+
+    ts = _declared()
+    for key in ("u_max_v", "position_min_m", "position_max_m", "velocity_max_mps"):
+        assert ts[f"safety.{key}"].doc == SAFETY[key].doc, key
+
+
+def test_each_gain_that_has_an_equation_cites_it():
+    cites = {name: t.doc for kind in ("sta_do", "ntsm") for name, t in
+             _declared(f'controller.kind="{kind}"').items() if name.startswith("controller.")}
+    eq = {"controller.sta.k1": 38, "controller.sta.k2": 38, "controller.ntsm.k3": 44,
+          "controller.ntsm.k4": 44, "controller.ntsm.beta1": 43,
+          "controller.differentiator.L": 40}
+    for name, number in eq.items():
+        assert cites[name].endswith(f" (Eq. {number})"), name
