@@ -18,8 +18,10 @@ class AgeLimits:
     __slots__ = ("stale_ns", "fault_ns", "r_stale", "r_fault", "r_none")
 
     def __init__(self, stale_after_ms: float, fault_after_ms: float, what: str) -> None:
-        self.stale_ns = int(stale_after_ms * 1e6)
-        self.fault_ns = int(fault_after_ms * 1e6)
+        # round, not int: 1.001 ms * 1e6 is 1000999.9999999999 in binary floating point,
+        # and truncating it would make the limit 1 ns short of what was configured.
+        self.stale_ns = round(stale_after_ms * 1e6)
+        self.fault_ns = round(fault_after_ms * 1e6)
         self.r_stale = f"newest {what} older than {stale_after_ms} ms"
         self.r_fault = f"no {what} for {fault_after_ms} ms"
         self.r_none = f"no {what} yet"

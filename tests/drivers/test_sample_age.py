@@ -101,3 +101,13 @@ def test_the_reasons_are_built_once_not_per_cycle():
     first = s.reason
     ages.classify(s, STAMP + STALE_NS + 2, 1)
     assert s.reason is first is ages.r_stale
+
+
+def test_a_limit_in_ms_is_exactly_that_many_ns():
+    """1.001 ms * 1e6 is 1000999.9999999999 in binary floating point: truncated, the limit
+    was 1 ns short of the configured one (1 491 of the limits 0.001..99.999 ms were)."""
+    from ehss_rt.drivers.sample_age import AgeLimits
+
+    short = [ms for ms in (k / 1000 for k in range(1, 100_000))
+             if AgeLimits(ms, ms, "x").stale_ns != int(f"{ms:.3f}".replace(".", "")) * 1000]
+    assert short == []
