@@ -8,7 +8,12 @@ method with the same signature.  ``batch_mean_us`` times batches of 1000 calls w
 pair (no per-call timer overhead).  Every call is told one period, as the loop tells it when
 it skipped none; ``after_gap_us`` is the median cost of a step told ``GAPS`` periods (every
 p-th sample of the same signal: the differentiator substeps such a gap, the others add it in
-closed form).  Usage: python tools/bench_control.py [--steps N]
+closed form).  Usage: python tools/bench_control.py [--steps N] [--baseline REV] [--rounds R]
+
+With ``--baseline REV`` the control package of git revision REV (loaded from ``git show``
+under another name) is measured in the same process, alternated with this tree's ``--rounds``
+times (the order swapped every round): ``vs_baseline`` holds, per law, the medians over the
+rounds of the per-call median and of the batch mean, and the ratios this / baseline.
 """
 
 from __future__ import annotations
@@ -18,14 +23,18 @@ import json
 import math
 import platform
 import statistics
+import subprocess
 import sys
 import time
+import types
 from array import array
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 from ehss_rt.control import make_controller
 
+ROOT = Path(__file__).resolve().parents[1]
 DT_S = 1e-3
 GAPS = (2, 11, 101)  # periods told after a stall (1 + the periods skipped)
 
@@ -111,9 +120,61 @@ LAWS: dict[str, dict[str, Any]] = {
 }
 
 
+def _baseline_factory(rev: str) -> Callable[..., Any]:
+    """make_controller as it was at ``rev``: ehss_rt/control/ of that revision, each module
+    loaded from git under the package name ``_baseline_control`` (its own imports rewritten
+    to it, so nothing of this tree's laws is mixed in)."""
+    def show(path: str) -> str:
+        return subprocess.run(["git", "-C", str(ROOT), "show", f"{rev}:{path}"],
+                              capture_output=True, text=True, check=True).stdout
+
+    names = subprocess.run(["git", "-C", str(ROOT), "ls-tree", "--name-only", rev,
+                            "ehss_rt/control/"], capture_output=True, text=True,
+                           check=True).stdout.split()
+    package = types.ModuleType("_baseline_control")
+    package.__path__ = []
+    sys.modules["_baseline_control"] = package
+    pending = {Path(n).stem: show(n).replace("ehss_rt.control", "_baseline_control")
+               for n in names if n.endswith(".py") and not n.endswith("__init__.py")}
+    while pending:  # in dependency order: a module whose imports are not loaded yet waits
+        for stem, src in list(pending.items()):
+            if any(f"_baseline_control.{other} " in src for other in pending if other != stem):
+                continue
+            module = types.ModuleType(f"_baseline_control.{stem}")
+            sys.modules[module.__name__] = module
+            exec(compile(src, f"{rev}:ehss_rt/control/{stem}.py", "exec"), module.__dict__)
+            setattr(package, stem, module)
+            del pending[stem]
+    init = show("ehss_rt/control/__init__.py").replace("ehss_rt.control", "_baseline_control")
+    exec(compile(init, f"{rev}:ehss_rt/control/__init__.py", "exec"), package.__dict__)
+    return package.make_controller  # type: ignore[no-any-return]
+
+
+def _alternated(rev: str, rounds: int, xs: list[float], vs: list[float]) -> dict[str, Any]:
+    theirs_factory = _baseline_factory(rev)
+    out: dict[str, Any] = {"revision": rev, "rounds": rounds}
+    for name, cfg in LAWS.items():
+        runs: dict[str, list[dict[str, float]]] = {"this": [], "baseline": []}
+        for r in range(rounds):
+            order = (("this", make_controller), ("baseline", theirs_factory))
+            for side, factory in order if r % 2 == 0 else order[::-1]:
+                ctrl = factory(cfg, DT_S)
+                ctrl.reset()
+                runs[side].append(_per_call(ctrl.step, xs, vs))
+        row: dict[str, float] = {}
+        for key in ("median_us", "batch_mean_us"):
+            ours = statistics.median(m[key] for m in runs["this"])
+            theirs = statistics.median(m[key] for m in runs["baseline"])
+            row.update({key: ours, f"baseline_{key}": theirs, f"ratio_{key}": ours / theirs})
+        out[name] = row
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=200_000)
+    ap.add_argument("--baseline", help="git revision to compare with, in the same run")
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args(argv)
     n = max(1000, args.steps)
     xs, vs = _signal(n)
@@ -138,6 +199,8 @@ def main(argv: list[str] | None = None) -> int:
             ctrl.reset()
             gaps[str(periods)] = _after_gap(ctrl.step, xs, vs, periods)
         out["laws"][name]["after_gap_us"] = gaps
+    if args.baseline:
+        out["vs_baseline"] = _alternated(args.baseline, args.rounds, xs, vs)
     json.dump(out, sys.stdout, indent=2)
     sys.stdout.write("\n")
     return 0

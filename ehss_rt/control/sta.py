@@ -53,7 +53,9 @@ part of the gap after s changed sign, which no sample showed.
 
 from __future__ import annotations
 
-from math import copysign, isfinite, nan, sqrt
+from math import isfinite, nan
+
+from ehss_rt.control import equations
 
 DISCRETIZATIONS = ("euler", "implicit")
 
@@ -76,6 +78,7 @@ class SuperTwisting:
         "_implicit",
         "_h2k2",
         "_hk1",
+        "_hk2",
         "s",
         "v",
         "dv",
@@ -115,6 +118,7 @@ class SuperTwisting:
         self._implicit = discretization == "implicit"
         self._h2k2 = self.dt_s * self.dt_s * self.k2
         self._hk1 = self.dt_s * self.k1
+        self._hk2 = self.dt_s * self.k2
         self.velocity_est_mps = nan
         self.rho_hat = nan
         self.reference_rate_mps = 0.0  # set by the loop (unused: s = e, Eq. 34)
@@ -138,63 +142,14 @@ class SuperTwisting:
         self.k1, self.k2 = k1, k2
         self._h2k2 = self.dt_s * self.dt_s * k2
         self._hk1 = self.dt_s * k1
+        self._hk2 = self.dt_s * k2
 
     def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
              periods: int = 1) -> float:
         # Eq. 34 (s = x5 - x5d) and Eq. 38
         return self.update(position_m - reference_m, 0.0, periods)
 
-    def update(self, s: float, offset_v: float = 0.0, periods: int = 1) -> float:
-        """One sample of Eq. 38 on sliding variable ``s``, ``periods`` sample periods after the
-        previous one; returns the limited command."""
-        h = self.dt_s
-        v = self.v
-        if periods > 1:  # the gap's periods the last step did not integrate (module docstring)
-            v += (periods - 1) * self.dv
-        self.s = s
-        if self._implicit:
-            w = s + h * v
-            h2k2 = self._h2k2
-            if -h2k2 <= w <= h2k2:
-                v_next = -s / h
-                u = v_next
-            else:
-                hk1 = self._hk1
-                aw = w if w > 0.0 else -w
-                # The root of r^2 + h k1 r - (|w| - h^2 k2) = 0, written without the
-                # cancellation of -h k1 + sqrt(...) when |w| - h^2 k2 << (h k1)^2.
-                c = aw - h2k2
-                r = 2.0 * c / (hk1 + sqrt(hk1 * hk1 + 4.0 * c))
-                if w > 0.0:
-                    v_next = v - h * self.k2
-                    u = v_next - self.k1 * r
-                else:
-                    v_next = v + h * self.k2
-                    u = v_next + self.k1 * r
-            dv = v_next - v
-        else:
-            u = v - self.k1 * copysign(sqrt(abs(s)), s)
-            if s > 0.0:
-                dv = -h * self.k2
-            elif s < 0.0:
-                dv = h * self.k2
-            else:
-                dv = 0.0
-        u += offset_v
-        u_max = self.u_max_v
-        if self.anti_windup and ((u > u_max and dv > 0.0) or (u < -u_max and dv < 0.0)):
-            # conditioned integration: do not integrate further into saturation
-            if self._implicit:
-                u -= dv  # u was computed with v+; keep it consistent with the frozen v
-            dv = 0.0
-        self.v = v + dv
-        self.dv = dv
-        self.u_unlimited_v = u
-        if u > u_max:
-            self.saturated = True
-            return u_max
-        if u < -u_max:
-            self.saturated = True
-            return -u_max
-        self.saturated = False
-        return u
+    # One sample of Eq. 38 on sliding variable ``s``, ``periods`` sample periods after the
+    # previous one; returns the limited command. Generated from the one template of the law
+    # (ehss_rt.control.equations.STA), which the batch engine's form comes from too.
+    update = equations.scalar(equations.STA)

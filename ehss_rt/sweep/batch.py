@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError
+from ehss_rt.control import equations as equations_control
 from ehss_rt.metrics import SETTLING_BAND
 from ehss_rt.plant import b0_from_plant_file, equations
 from ehss_rt.runner import command_limit
@@ -216,28 +217,23 @@ def _sgn_sqrt(x: np.ndarray) -> np.ndarray:
 
 
 class StaBatch:
-    """SuperTwisting.update (Eq. 38, Euler) with its anti-windup, over N points."""
+    """SuperTwisting.update (Eq. 38, Euler) with its anti-windup, over N points: the numpy
+    form generated from the law's one template (ehss_rt.control.equations.STA)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
-        self.k1 = np.array([s.k1 for s in laws])
-        self.hk2 = np.array([s.dt_s * s.k2 for s in laws])
-        self.u_max = np.array([s.u_max_v for s in laws])
-        self.anti_windup = laws[0].anti_windup
+        law = equations_control.STA
+        # the gains in the template's order, one array each, read from the scalar laws
+        self.gains = [np.array([getattr(s, attr) for s in laws]) for attr in law.gains.values()]
+        self.h = laws[0].dt_s
         self.v = np.zeros(len(laws))
+        self._update = equations_control.batch(law, IMPLICIT=False,
+                                               ANTI_WINDUP=laws[0].anti_windup)
 
     def reset(self, mask: np.ndarray) -> None:
         self.v[mask] = 0.0
 
     def update(self, s: np.ndarray, offset: np.ndarray | float) -> np.ndarray:
-        v = self.v
-        u = v - self.k1 * _sgn_sqrt(s)
-        dv = -self.hk2 * np.sign(s)
-        u = u + offset
-        u_max = self.u_max
-        if self.anti_windup:
-            dv = np.where(((u > u_max) & (dv > 0.0)) | ((u < -u_max) & (dv < 0.0)), 0.0, dv)
-        self.v = v + dv
-        return np.clip(u, -u_max, u_max)
+        return self._update(self, s, offset)  # type: ignore[no-any-return]
 
 
 class DiffBatch:

@@ -1,0 +1,299 @@
+"""The control laws' per-step arithmetic, written once, and the code generated from it.
+
+Each law's update is one template in plain Python over named gains and states (the paper's
+equation numbers in its comments). From it come, compiled once:
+
+* the scalar law's method (``SuperTwisting.update``): the template with its gains read from
+  the object (``k1`` -> ``self.k1``), between the scalar bookkeeping (the gap of ``periods``
+  sample periods, the stored state, the saturation flag), on plain floats;
+* the batch engine's numpy form (:mod:`ehss_rt.sweep.batch`), the one-period case over one
+  array per point: a data-dependent ``if`` becomes ``np.where``, ``and``/``or`` become
+  ``&``/``|``, ``copysign``/``sqrt``/``abs`` the numpy ufuncs.
+
+So a change to a law's equation is one edit here (tests/control/test_equations.py makes one
+and sees it in the scalar law and in the batch). Template rules: an ``if`` on an upper-case
+name is an option -- in the scalar form a test of the object's flag (``IMPLICIT`` ->
+``self._implicit``, as the hand-written law branched), in the numpy form resolved when the
+code is generated; any other ``if`` (``elif`` chains too) assigns plain names, a name it does
+not assign in a branch keeps its value; ``u = limit(u, u_max)`` ends the template: the
+scalar form returns the limited command and sets ``saturated``, the numpy form clips.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+from math import copysign, sqrt
+from typing import Any
+
+import numpy as np
+
+from ehss_rt.plant.equations import _parse, _src, _targets
+
+
+@dataclass(frozen=True, eq=False)  # hashed by identity: the compiled forms are cached
+class Law:
+    name: str
+    template: str
+    # template name -> what the scalar form reads it as (a gain of the object, "self.k1");
+    # a name not here is a local of the scalar frame
+    scalar: dict[str, str]
+    options: dict[str, str]  # option name -> the scalar object's flag, "self._implicit"
+    # the scalar method around the template: {body} the template, {x} and {hi} the
+    # limit's arguments (when the template ends with one)
+    scalar_frame: str
+    # the batch gains, one array each (template name -> the scalar object's attribute),
+    # unpacked in the numpy frame by {gains}
+    gains: dict[str, str]
+    numpy_frame: str
+
+
+# The STA (Eq. 38) in its two discretisations (sta.py's docstring derives the implicit one),
+# with the conditioned-integration anti-windup. s: the sliding variable, v: the integrator
+# (after the gap's catch-up), offset_v: what the composite laws add before the limit.
+STA = Law(
+    name="SuperTwisting",
+    template="""
+if IMPLICIT:
+    w = s + h * v
+    if -h2k2 <= w <= h2k2:
+        v_next = -s / h
+        u = v_next
+    else:
+        aw = w if w > 0.0 else -w
+        # The root of r^2 + h k1 r - (|w| - h^2 k2) = 0, written without the
+        # cancellation of -h k1 + sqrt(...) when |w| - h^2 k2 << (h k1)^2.
+        c = aw - h2k2
+        r = 2.0 * c / (hk1 + sqrt(hk1 * hk1 + 4.0 * c))
+        if w > 0.0:
+            v_next = v - hk2
+            u = v_next - k1 * r
+        else:
+            v_next = v + hk2
+            u = v_next + k1 * r
+    dv = v_next - v
+else:
+    u = v - k1 * copysign(sqrt(abs(s)), s)  # Eq. 38, explicit Euler
+    if s > 0.0:
+        dv = -hk2
+    elif s < 0.0:
+        dv = hk2
+    else:
+        dv = 0.0
+u += offset_v
+if ANTI_WINDUP:
+    if (u > u_max and dv > 0.0) or (u < -u_max and dv < 0.0):
+        # conditioned integration: do not integrate further into saturation
+        if IMPLICIT:
+            u -= dv  # u was computed with v+; keep it consistent with the frozen v
+        dv = 0.0
+v_new = v + dv
+u = limit(u, u_max)
+""",
+    scalar={"k1": "self.k1", "hk1": "self._hk1", "hk2": "self._hk2", "h2k2": "self._h2k2"},
+    options={"IMPLICIT": "self._implicit", "ANTI_WINDUP": "self.anti_windup"},
+    scalar_frame='''
+def update(self, s, offset_v=0.0, periods=1):
+    """One sample of Eq. 38 on sliding variable ``s``, ``periods`` sample periods after the
+    previous one; returns the limited command (generated from ehss_rt.control.equations)."""
+    h = self.dt_s
+    v = self.v
+    if periods > 1:  # the gap's periods the last step did not integrate (sta.py's docstring)
+        v += (periods - 1) * self.dv
+    self.s = s
+    u_max = self.u_max_v
+{body}
+    self.v = v_new
+    self.dv = dv
+    self.u_unlimited_v = {x}
+    if {x} > {hi}:
+        self.saturated = True
+        return {hi}
+    if {x} < -{hi}:
+        self.saturated = True
+        return -{hi}
+    self.saturated = False
+    return {x}
+''',
+    gains={"k1": "k1", "hk1": "_hk1", "hk2": "_hk2", "h2k2": "_h2k2", "u_max": "u_max_v"},
+    numpy_frame='''
+def update(self, s, offset_v):
+    h = self.h
+    v = self.v
+    ({gains},) = self.gains
+{body}
+    self.v = v_new
+    return np.clip({x}, -{hi}, {hi})
+''',
+)
+
+
+def _split(law: Law) -> tuple[list[ast.stmt], ast.expr | None, ast.expr | None]:
+    """The template's body before its limit, and the limit's arguments (None without)."""
+    body = _parse(law.template)
+    last = body[-1]
+    if (isinstance(last, ast.Assign) and isinstance(last.value, ast.Call)
+            and isinstance(last.value.func, ast.Name) and last.value.func.id == "limit"):
+        x, hi = last.value.args
+        return body[:-1], x, hi
+    if "{x}" in law.scalar_frame:
+        raise ValueError(f"{law.name}: the template must end with u = limit(u, u_max)")
+    return body, None, None
+
+
+def _unparse(node: ast.expr | None) -> str:
+    return "" if node is None else ast.unparse(node)
+
+
+# ---- scalar code --------------------------------------------------------------------------
+
+
+class _ToScalar(ast.NodeTransformer):
+    """Gains and option flags as the scalar object holds them."""
+
+    def __init__(self, names: dict[str, str]) -> None:
+        self.names = {k: ast.parse(v, mode="eval").body for k, v in names.items()}
+
+    def visit_Name(self, node: ast.Name) -> ast.AST:
+        expr = self.names.get(node.id)
+        return node if expr is None else copy.deepcopy(expr)
+
+
+def scalar_source(law: Law) -> str:
+    body, x, hi = _split(law)
+    to_scalar = _ToScalar({**law.scalar, **law.options})
+    stmts = [to_scalar.visit(copy.deepcopy(s)) for s in body]
+    return law.scalar_frame.format(body=_src(stmts, "    "), x=_unparse(x), hi=_unparse(hi))
+
+
+@cache
+def scalar(law: Law) -> Callable[..., Any]:
+    """The scalar law's method, compiled once."""
+    namespace: dict[str, Any] = {"copysign": copysign, "sqrt": sqrt}
+    exec(compile(scalar_source(law), f"<{law.name} step>", "exec"), namespace)
+    (method,) = (v for k, v in namespace.items() if k not in ("copysign", "sqrt", "__builtins__"))
+    return method  # type: ignore[no-any-return]
+
+
+# ---- numpy code ---------------------------------------------------------------------------
+
+_UFUNCS = {"abs": "abs", "sqrt": "sqrt", "copysign": "copysign", "clip": "clip"}
+
+
+class _Numpy(ast.NodeTransformer):
+    def visit_Call(self, node: ast.Call) -> ast.AST:
+        self.generic_visit(node)
+        if isinstance(node.func, ast.Name) and node.func.id in _UFUNCS:
+            node.func = ast.Attribute(ast.Name("np", ast.Load()), _UFUNCS[node.func.id],
+                                      ast.Load())
+        return node
+
+    def visit_BoolOp(self, node: ast.BoolOp) -> ast.AST:
+        self.generic_visit(node)
+        op: ast.operator = ast.BitAnd() if isinstance(node.op, ast.And) else ast.BitOr()
+        out = node.values[0]
+        for value in node.values[1:]:
+            out = ast.BinOp(out, op, value)
+        return out
+
+    def visit_Compare(self, node: ast.Compare) -> ast.AST:
+        self.generic_visit(node)
+        if len(node.ops) == 1:
+            return node
+        # a <= b <= c -> (a <= b) & (b <= c)
+        terms = [node.left, *node.comparators]
+        parts = [ast.Compare(terms[j], [op], [terms[j + 1]]) for j, op in enumerate(node.ops)]
+        out: ast.expr = parts[0]
+        for p in parts[1:]:
+            out = ast.BinOp(out, ast.BitAnd(), p)
+        return out
+
+    def visit_IfExp(self, node: ast.IfExp) -> ast.AST:
+        self.generic_visit(node)
+        return ast.Call(ast.Attribute(ast.Name("np", ast.Load()), "where", ast.Load()),
+                        [node.test, node.body, node.orelse], [])
+
+
+def _specialise(body: list[ast.stmt], flags: dict[str, bool]) -> list[ast.stmt]:
+    out: list[ast.stmt] = []
+    for s in body:
+        if isinstance(s, ast.If) and isinstance(s.test, ast.Name) and s.test.id in flags:
+            out += _specialise(s.body if flags[s.test.id] else s.orelse, flags)
+        elif isinstance(s, ast.If):
+            out.append(ast.If(s.test, _specialise(s.body, flags), _specialise(s.orelse, flags)))
+        else:
+            out.append(s)
+    return out
+
+
+def _as_assign(s: ast.stmt) -> tuple[str, ast.expr]:
+    if isinstance(s, ast.Assign) and len(_targets(s)) == 1:
+        return _targets(s)[0], s.value
+    if isinstance(s, ast.AugAssign) and isinstance(s.target, ast.Name):
+        return s.target.id, ast.BinOp(ast.Name(s.target.id, ast.Load()), s.op, s.value)
+    raise ValueError(f"template: {ast.unparse(s)}: only plain assignments in a data if")
+
+
+def _where(body: list[ast.stmt], counter: list[int]) -> list[ast.stmt]:
+    """Data-dependent ifs as np.where, nested ifs and elif chains included: each branch is
+    run as straight code on its own names, then the names either branch assigns merged."""
+    out: list[ast.stmt] = []
+    for s in body:
+        if not isinstance(s, ast.If):
+            out.append(s)
+            continue
+        counter[0] += 1
+        tag = counter[0]
+        mask = f"_m{tag}"
+        out += _parse(f"{mask} = {ast.unparse(s.test)}")
+        merged: list[str] = []
+        branches = []
+        for side, block in (("t", s.body), ("f", s.orelse)):
+            code = _where(block, counter)
+            names: dict[str, str] = {}
+            renamed: list[ast.stmt] = []
+            for a in code:
+                target, value = _as_assign(a)
+                value = _Rename(names).visit(copy.deepcopy(value))
+                names[target] = f"_{side}{tag}_{target}"
+                renamed.append(ast.Assign([ast.Name(names[target], ast.Store())], value))
+                if target not in merged and not target.startswith("_"):
+                    merged.append(target)  # a nested if's own temporaries stay inside
+            out += renamed
+            branches.append(names)
+        for n in merged:
+            then, other = branches[0].get(n, n), branches[1].get(n, n)
+            out += _parse(f"{n} = np.where({mask}, {then}, {other})")
+    return out
+
+
+class _Rename(ast.NodeTransformer):
+    def __init__(self, names: dict[str, str]) -> None:
+        self.names = names
+
+    def visit_Name(self, node: ast.Name) -> ast.AST:
+        new = self.names.get(node.id)
+        return ast.Name(new, node.ctx) if new else node
+
+
+def numpy_source(law: Law, flags: dict[str, bool]) -> str:
+    body, x, hi = _split(law)
+    stmts = [_Numpy().visit(s) for s in _where(_specialise(body, flags), [0])]
+    return law.numpy_frame.format(gains=", ".join(law.gains), body=_src(stmts, "    "),
+                                  x=_unparse(x), hi=_unparse(hi))
+
+
+@cache
+def _batch(law: Law, flags: tuple[tuple[str, bool], ...]) -> Callable[..., Any]:
+    namespace: dict[str, Any] = {"np": np}
+    exec(compile(numpy_source(law, dict(flags)), f"<{law.name} batch>", "exec"), namespace)
+    (method,) = (v for k, v in namespace.items() if k not in ("np", "__builtins__"))
+    return method  # type: ignore[no-any-return]
+
+
+def batch(law: Law, **flags: bool) -> Callable[..., Any]:
+    """The batch method for one combination of options, compiled once."""
+    return _batch(law, tuple(sorted(flags.items())))
