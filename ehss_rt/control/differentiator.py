@@ -56,7 +56,9 @@ A longer gap restarts the differentiator on the gap's slope: u = v = (f - f_last
 
 from __future__ import annotations
 
-from math import copysign, isfinite, nan, sqrt
+from math import isfinite, nan, sqrt
+
+from ehss_rt.control import equations
 
 DISCRETIZATIONS = ("euler", "implicit")
 L_DEFAULT = 1.0  # m/s^2, bound on |x_l''| for the rig; see the module docstring
@@ -131,46 +133,10 @@ class LevantDifferentiator:
         self._h2alpha = self.dt_s * self.dt_s * self.alpha
         self._halpha = self.dt_s * self.alpha
 
-    def step(self, f: float, periods: int = 1) -> float:
-        # Eq. 40
-        if not self.started:
-            self.z = f
-            self.v = 0.0
-            self.started = True
-        elif periods > 1 and self._bridge(f, periods):
-            return self.u
-        self.f = f
-        h = self.dt_s
-        z = self.z
-        v = self.v
-        if self._implicit:
-            a = self._a
-            h2alpha = self._h2alpha
-            b = f - z - h * v
-            if b < -h2alpha:
-                c = -(b + h2alpha)  # > 0; the same root without cancellation (see sta.py)
-                r = 2.0 * c / (a + sqrt(a * a + 4.0 * c))
-                v = v - self._halpha
-                u = v - self.lam * r
-            elif b <= h2alpha:  # at b = +-h^2 alpha both neighbours agree (r = 0): < or <=
-                v = v + b / h
-                u = (f - z) / h
-            else:
-                c = b - h2alpha  # > 0
-                r = 2.0 * c / (a + sqrt(a * a + 4.0 * c))
-                v = v + self._halpha
-                u = v + self.lam * r
-        else:
-            e = f - z
-            u = v + self.lam * copysign(sqrt(abs(e)), e)
-            if e > 0.0:
-                v = v + self._halpha
-            elif e < 0.0:
-                v = v - self._halpha
-        self.z = z + h * u
-        self.v = v
-        self.u = u
-        return u
+    # Eq. 40: one sample f, periods sample periods after the previous one; returns the
+    # derivative estimate. Generated from the law's one template
+    # (ehss_rt.control.equations.DIFFERENTIATOR), which the batch engine's form comes from too.
+    step = equations.scalar(equations.DIFFERENTIATOR)
 
     def _bridge(self, f: float, periods: int) -> bool:
         """The gap before sample ``f``: its periods - 1 missing samples, interpolated; True

@@ -26,7 +26,7 @@ import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
-from math import copysign, sqrt
+from math import copysign, nan, sqrt
 from typing import Any
 
 import numpy as np
@@ -131,6 +131,78 @@ def update(self, s, offset_v):
 )
 
 
+# Levant's differentiator (Eq. 40) in its two discretisations (differentiator.py's docstring
+# derives the implicit closed form). f: the sample, z: the estimate of f, v: of its slope.
+DIFFERENTIATOR = Law(
+    name="LevantDifferentiator",
+    template="""
+if IMPLICIT:
+    b = f - z - h * v
+    if b < -h2alpha:
+        c = -(b + h2alpha)  # > 0; the same root without cancellation (see the STA)
+        r = 2.0 * c / (a + sqrt(a * a + 4.0 * c))
+        v = v - halpha
+        u = v - lam * r
+    elif b <= h2alpha:  # at b = +-h^2 alpha both neighbours agree (r = 0): < or <=
+        v = v + b / h
+        u = (f - z) / h
+    else:
+        c = b - h2alpha  # > 0
+        r = 2.0 * c / (a + sqrt(a * a + 4.0 * c))
+        v = v + halpha
+        u = v + lam * r
+else:
+    e = f - z
+    u = v + lam * copysign(sqrt(abs(e)), e)  # Eq. 40, explicit Euler
+    if e > 0.0:
+        v = v + halpha
+    elif e < 0.0:
+        v = v - halpha
+z = z + h * u
+""",
+    scalar={"lam": "self.lam", "a": "self._a", "h2alpha": "self._h2alpha",
+            "halpha": "self._halpha"},
+    options={"IMPLICIT": "self._implicit"},
+    scalar_frame='''
+def step(self, f, periods=1):
+    """One sample ``f``, ``periods`` sample periods after the previous one; returns the
+    derivative estimate (generated from ehss_rt.control.equations)."""
+    if not self.started:
+        self.z = f
+        self.v = 0.0
+        self.started = True
+    elif periods > 1 and self._bridge(f, periods):
+        return self.u
+    self.f = f
+    h = self.dt_s
+    z = self.z
+    v = self.v
+{body}
+    self.z = z
+    self.v = v
+    self.u = u
+    return u
+''',
+    gains={"lam": "lam", "a": "_a", "h2alpha": "_h2alpha", "halpha": "_halpha"},
+    numpy_frame='''
+def step(self, f):
+    fresh = ~self.started
+    if fresh.any():  # the first sample after reset: z = f, v = 0
+        self.z = np.where(fresh, f, self.z)
+        self.v = np.where(fresh, 0.0, self.v)
+        self.started = self.started | fresh
+    h = self.h
+    z = self.z
+    v = self.v
+    ({gains},) = self.gains
+{body}
+    self.z = z
+    self.v = v
+    return u
+''',
+)
+
+
 def _split(law: Law) -> tuple[list[ast.stmt], ast.expr | None, ast.expr | None]:
     """The template's body before its limit, and the limit's arguments (None without)."""
     body = _parse(law.template)
@@ -169,13 +241,19 @@ def scalar_source(law: Law) -> str:
     return law.scalar_frame.format(body=_src(stmts, "    "), x=_unparse(x), hi=_unparse(hi))
 
 
-@cache
-def scalar(law: Law) -> Callable[..., Any]:
-    """The scalar law's method, compiled once."""
-    namespace: dict[str, Any] = {"copysign": copysign, "sqrt": sqrt}
-    exec(compile(scalar_source(law), f"<{law.name} step>", "exec"), namespace)
-    (method,) = (v for k, v in namespace.items() if k not in ("copysign", "sqrt", "__builtins__"))
+def _compiled(source: str, filename: str, namespace: dict[str, Any]) -> Callable[..., Any]:
+    before = set(namespace) | {"__builtins__"}
+    exec(compile(source, filename, "exec"), namespace)
+    (method,) = (v for k, v in namespace.items() if k not in before)
     return method  # type: ignore[no-any-return]
+
+
+@cache
+def scalar(law: Law, **constants: Any) -> Callable[..., Any]:
+    """The scalar law's method, compiled once; ``constants`` are names its frame reads that
+    the law's module defines (the differentiator's MAX_SUBSTEPS)."""
+    namespace: dict[str, Any] = {"copysign": copysign, "sqrt": sqrt, "nan": nan, **constants}
+    return _compiled(scalar_source(law), f"<{law.name} step>", namespace)
 
 
 # ---- numpy code ---------------------------------------------------------------------------
@@ -288,10 +366,7 @@ def numpy_source(law: Law, flags: dict[str, bool]) -> str:
 
 @cache
 def _batch(law: Law, flags: tuple[tuple[str, bool], ...]) -> Callable[..., Any]:
-    namespace: dict[str, Any] = {"np": np}
-    exec(compile(numpy_source(law, dict(flags)), f"<{law.name} batch>", "exec"), namespace)
-    (method,) = (v for k, v in namespace.items() if k not in ("np", "__builtins__"))
-    return method  # type: ignore[no-any-return]
+    return _compiled(numpy_source(law, dict(flags)), f"<{law.name} batch>", {"np": np})
 
 
 def batch(law: Law, **flags: bool) -> Callable[..., Any]:

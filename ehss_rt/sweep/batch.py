@@ -237,31 +237,24 @@ class StaBatch:
 
 
 class DiffBatch:
-    """LevantDifferentiator.step (Eq. 40, Euler) over N points."""
+    """LevantDifferentiator.step (Eq. 40, Euler) over N points: the numpy form generated
+    from the law's one template (ehss_rt.control.equations.DIFFERENTIATOR)."""
 
     def __init__(self, diffs: Sequence[Any]) -> None:
-        self.lam = np.array([d.lam for d in diffs])
-        self.halpha = np.array([d._halpha for d in diffs])
+        law = equations_control.DIFFERENTIATOR
+        self.gains = [np.array([getattr(d, attr) for d in diffs]) for attr in law.gains.values()]
         self.h = diffs[0].dt_s
         n = len(diffs)
         self.z = np.zeros(n)
         self.v = np.zeros(n)
         self.started = np.zeros(n, dtype=bool)
+        self._step = equations_control.batch(law, IMPLICIT=False)
 
     def reset(self, mask: np.ndarray) -> None:
         self.started[mask] = False
 
     def step(self, f: np.ndarray) -> np.ndarray:
-        fresh = ~self.started
-        if fresh.any():
-            self.z = np.where(fresh, f, self.z)
-            self.v = np.where(fresh, 0.0, self.v)
-            self.started = self.started | fresh
-        e = f - self.z
-        u = self.v + self.lam * _sgn_sqrt(e)
-        self.v = self.v + self.halpha * np.sign(e)
-        self.z = self.z + self.h * u
-        return u
+        return self._step(self, f)  # type: ignore[no-any-return]
 
 
 class StaLaw:

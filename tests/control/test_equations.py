@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from ehss_rt.control import equations
+from ehss_rt.control.differentiator import LevantDifferentiator
 from ehss_rt.control.sta import SuperTwisting
-from ehss_rt.sweep.batch import StaBatch
+from ehss_rt.sweep.batch import DiffBatch, StaBatch
 
 STA_EULER = "u = v - k1 * copysign(sqrt(abs(s)), s)"
 
@@ -88,3 +89,58 @@ def test_a_template_must_end_with_the_limit():
         "u = limit(u, u_max)", "u = u"))
     with pytest.raises(ValueError, match="limit"):
         equations.scalar_source(bad)
+
+
+def _diff_run(cls: type[LevantDifferentiator], lams: list[float], fs: np.ndarray
+              ) -> list[list[float]]:
+    """Each point's differentiator over the samples fs[:, j]; the estimates, sample by
+    sample."""
+    out = []
+    for j, lam in enumerate(lams):
+        d = cls(1.0, 1e-3, lambda_=lam)
+        out.append([d.step(float(f)) for f in fs[:, j]])
+    return np.array(out).T.tolist()
+
+
+def _diff_signal(rng: np.random.Generator, n: int, steps: int) -> np.ndarray:
+    """A drifting sine per point, with samples repeated so that e = 0 is hit exactly."""
+    k = np.arange(steps)[:, None]
+    fs = 0.05 + rng.uniform(1e-3, 1e-2, n) * np.sin(rng.uniform(1.0, 20.0, n) * k * 1e-3)
+    fs[5::9] = fs[4::9][: fs[5::9].shape[0]]
+    return fs
+
+
+def test_differentiator_array_form_is_the_float_form_bit_for_bit():
+    rng = np.random.default_rng(3)
+    n, steps = 100, 60
+    lams = rng.uniform(0.5, 5.0, n).tolist()
+    fs = _diff_signal(rng, n, steps)
+    want = _diff_run(LevantDifferentiator, lams, fs)
+    batch = DiffBatch([LevantDifferentiator(1.0, 1e-3, lambda_=lam) for lam in lams])
+    assert [batch.step(fs[k]).tolist() for k in range(steps)] == want
+
+
+def test_one_edit_changes_the_scalar_differentiator_and_its_batch_twin():
+    # The edit: the square-root term's gain doubled in the template; the same as lambda
+    # doubled, exactly ((2.0 * lam) * x is the product the doubled gain gives).
+    term = "u = v + lam * copysign(sqrt(abs(e)), e)"
+    edited = dataclasses.replace(equations.DIFFERENTIATOR,
+                                 template=equations.DIFFERENTIATOR.template.replace(
+                                     term, term.replace("lam *", "2.0 * lam *")))
+    assert edited.template != equations.DIFFERENTIATOR.template
+
+    class Edited(LevantDifferentiator):
+        __slots__ = ()
+        step = equations.scalar(edited)
+
+    rng = np.random.default_rng(8)
+    n, steps = 50, 40
+    lams = rng.uniform(0.5, 5.0, n).tolist()
+    fs = _diff_signal(rng, n, steps)
+    want = _diff_run(LevantDifferentiator, [2.0 * lam for lam in lams], fs)
+    assert _diff_run(Edited, lams, fs) == want
+    assert _diff_run(LevantDifferentiator, lams, fs) != want
+    batch = DiffBatch([LevantDifferentiator(1.0, 1e-3, lambda_=lam) for lam in lams])
+    batch._step = equations.batch(edited, IMPLICIT=False)
+    assert [batch.step(fs[k]).tolist() for k in range(steps)] == want
+
