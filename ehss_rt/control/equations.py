@@ -203,6 +203,64 @@ def step(self, f):
 )
 
 
+# The disturbance observer (Eq. 41) and its compensation (Eq. 42) of STA+DO, in the paper's
+# form (unit input gain, no filter) and the practical one (the nominal input gain b0 and a
+# first-order filter, sta_do.py's docstring); the STA it feeds is the STA's template above.
+# x: the position, xdot: the differentiator's estimate (Eq. 40), u_applied: the valve's
+# command of the previous cycle.
+STA_DO = Law(
+    name="StaDo",
+    template="""
+if PAPER:
+    rho = xdot - x - u_applied  # Eq. 41
+    rho_f = rho
+    offset = -(x + rho)  # Eq. 42
+else:
+    rho = xdot - b0 * u_applied  # Eq. 41 with the nominal input gain b0
+    rho_f = rho_hat + a * (rho - rho_hat)
+    offset = -rho_f * inv_b0  # Eq. 42 with b0
+""",
+    # the filter's weight over a long gap: the zero-order hold of gap periods at once
+    scalar={"x": "position_m", "u_applied": "self.u_applied_v", "b0": "self.b0",
+            "rho_hat": "self.rho_hat", "inv_b0": "self._inv_b0",
+            "a": "self._a if gap == 1 else 1.0 - self._decay ** gap"},
+    options={"PAPER": "self._paper"},
+    scalar_frame='''
+def step(self, reference_m, position_m, velocity_mps=nan, periods=1):
+    """One sample of Eq. 39-42 (generated from ehss_rt.control.equations)."""
+    gap = periods  # the periods the differentiator and the filter still have to bridge
+    if (periods > 1 and not self._paper and self.diff.started
+            and periods - 1 <= MAX_SUBSTEPS):
+        self._bridge(position_m, periods)
+        gap = 1
+    xdot = self.diff.step(position_m, gap)  # Eq. 40
+    self.velocity_est_mps = xdot
+    s = position_m - reference_m  # Eq. 34
+    self.s = s
+{body}
+    self.rho_raw = rho
+    self.rho_hat = rho_f
+    u = self.sta.update(s, offset, periods)
+    self.u_applied_v = u  # until the loop reports what the valve got
+    return u
+''',
+    gains={"b0": "b0", "a": "_a", "inv_b0": "_inv_b0"},
+    numpy_frame='''
+def step(self, ref, x, vel):
+    xdot = self.diff.step(x)  # Eq. 40
+    s = x - ref  # Eq. 34
+    u_applied = self.u_prev
+    rho_hat = self.rho_hat
+    ({gains},) = self.gains
+{body}
+    self.rho_hat = rho_f
+    u = self.sta.update(s, offset)
+    self.u_prev = u
+    return u
+''',
+)
+
+
 def _split(law: Law) -> tuple[list[ast.stmt], ast.expr | None, ast.expr | None]:
     """The template's body before its limit, and the limit's arguments (None without)."""
     body = _parse(law.template)

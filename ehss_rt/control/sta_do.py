@@ -69,6 +69,7 @@ from __future__ import annotations
 
 from math import exp, isfinite, nan
 
+from ehss_rt.control import equations
 from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator, differentiator_for
 from ehss_rt.control.sta import SuperTwisting
 
@@ -162,32 +163,9 @@ class StaDo:
             self._decay = exp(-self.w_q_rad_s * self.dt_s)
             self._a = 1.0 - self._decay
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
-             periods: int = 1) -> float:
-        gap = periods  # the periods the differentiator and the filter still have to bridge
-        if (periods > 1 and not self._paper and self.diff.started
-                and periods - 1 <= MAX_SUBSTEPS):
-            self._bridge(position_m, periods)
-            gap = 1
-        xdot = self.diff.step(position_m, gap)  # Eq. 40
-        self.velocity_est_mps = xdot
-        s = position_m - reference_m  # Eq. 34
-        self.s = s
-        if self._paper:
-            rho = xdot - position_m - self.u_applied_v  # Eq. 41
-            self.rho_raw = rho
-            self.rho_hat = rho
-            offset = -(position_m + rho)  # Eq. 42
-        else:
-            rho = xdot - self.b0 * self.u_applied_v  # Eq. 41 with nominal input gain b0
-            self.rho_raw = rho
-            a = self._a if gap == 1 else 1.0 - self._decay ** gap  # ZOH over a long gap
-            rho_f = self.rho_hat + a * (rho - self.rho_hat)
-            self.rho_hat = rho_f
-            offset = -rho_f * self._inv_b0  # Eq. 42 with b0
-        u = self.sta.update(s, offset, periods)
-        self.u_applied_v = u  # until the loop reports what the valve got
-        return u
+    # Eq. 39-42: the observer and compensation generated from the law's one template
+    # (ehss_rt.control.equations.STA_DO), which the batch engine's form comes from too.
+    step = equations.scalar(equations.STA_DO, MAX_SUBSTEPS=MAX_SUBSTEPS)
 
     def _bridge(self, position_m: float, periods: int) -> None:
         """The gap's missing samples through the differentiator and the filter (Eq. 40, 41;

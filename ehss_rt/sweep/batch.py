@@ -269,18 +269,18 @@ class StaLaw:
 
 
 class StaDoLaw:
-    """StaDo.step (Eq. 39-42; practical or paper form) over N points."""
+    """StaDo.step (Eq. 39-42; practical or paper form) over N points: the numpy form
+    generated from the law's one template (ehss_rt.control.equations.STA_DO)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
         self.sta = StaBatch([law.sta for law in laws])
         self.diff = DiffBatch([law.diff for law in laws])
-        self.paper = laws[0]._paper
-        self.b0 = np.array([law.b0 for law in laws])
-        self.a = np.array([law._a for law in laws])
-        self.inv_b0 = np.array([law._inv_b0 for law in laws])
+        law = equations_control.STA_DO
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         n = len(laws)
         self.rho_hat = np.zeros(n)
         self.u_prev = np.zeros(n)
+        self._step = equations_control.batch(law, PAPER=laws[0]._paper)
 
     def applied(self, u_out: np.ndarray) -> None:
         """The loop reports what the valve got: the observer's known input (Eq. 41)."""
@@ -293,20 +293,7 @@ class StaDoLaw:
         self.u_prev[mask] = 0.0
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        xdot = self.diff.step(pos)  # Eq. 40
-        s = pos - ref  # Eq. 34
-        if self.paper:
-            rho = xdot - pos - self.u_prev  # Eq. 41
-            self.rho_hat = rho
-            offset = -(pos + rho)  # Eq. 42
-        else:
-            rho = xdot - self.b0 * self.u_prev  # Eq. 41 with b0
-            rho_f = self.rho_hat + self.a * (rho - self.rho_hat)
-            self.rho_hat = rho_f
-            offset = -rho_f * self.inv_b0  # Eq. 42 with b0
-        u = self.sta.update(s, offset)
-        self.u_prev = u
-        return u
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 class NtsmLaw:

@@ -5,14 +5,16 @@ and both forms follow it; the float and array forms agree to the last bit."""
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
 
 from ehss_rt.control import equations
-from ehss_rt.control.differentiator import LevantDifferentiator
+from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
 from ehss_rt.control.sta import SuperTwisting
-from ehss_rt.sweep.batch import DiffBatch, StaBatch
+from ehss_rt.control.sta_do import StaDo
+from ehss_rt.sweep.batch import DiffBatch, StaBatch, StaDoLaw
 
 STA_EULER = "u = v - k1 * copysign(sqrt(abs(s)), s)"
 
@@ -144,3 +146,68 @@ def test_one_edit_changes_the_scalar_differentiator_and_its_batch_twin():
     batch._step = equations.batch(edited, IMPLICIT=False)
     assert [batch.step(fs[k]).tolist() for k in range(steps)] == want
 
+
+def _law_runs(scalar_laws: list[Any], batch_law: Any, steps: int, seed: int
+              ) -> tuple[list[list[float]], list[list[float]]]:
+    """Each point's scalar law and the batch twin over the same positions (a step of 20 mm
+    answered by a drifting sine, as a closed loop sees it), the valve given each command."""
+    rng = np.random.default_rng(seed)
+    n = len(scalar_laws)
+    k = np.arange(steps)[:, None]
+    pos = 0.05 + 0.02 * (1.0 - np.exp(-k * rng.uniform(5e-3, 5e-2, n))) \
+        + 1e-4 * np.sin(rng.uniform(1.0, 50.0, n) * k * 1e-3)
+    ref = np.full(n, 0.07)
+    vel = np.gradient(pos, 1e-3, axis=0)
+    want = []
+    for j, law in enumerate(scalar_laws):
+        law.reset()
+        us = []
+        for i in range(steps):
+            us.append(law.step(0.07, float(pos[i, j]), float(vel[i, j]), 1))
+            law.u_applied_v = us[-1]
+        want.append(us)
+    batch_law.reset(np.ones(n, dtype=bool))
+    got = []
+    for i in range(steps):
+        u = batch_law.step(ref, pos[i], vel[i])
+        if hasattr(batch_law, "applied"):
+            batch_law.applied(u)
+        got.append(u.tolist())
+    return np.array(want).T.tolist(), got
+
+
+def _sta_do_laws(n: int, form: str) -> list[StaDo]:
+    rng = np.random.default_rng(21)
+    return [StaDo(float(k1), float(k2), 1e-3, u_max_v=2.0, form=form, b0=float(b0))
+            for k1, k2, b0 in zip(rng.uniform(3.0, 8.0, n), rng.uniform(0.005, 0.05, n),
+                                  rng.uniform(0.005, 0.02, n), strict=True)]
+
+
+@pytest.mark.parametrize("form", ["practical", "paper"])
+def test_sta_do_array_form_is_the_float_form_bit_for_bit(form):
+    want, got = _law_runs(_sta_do_laws(40, form), StaDoLaw(_sta_do_laws(40, form)), 300, 2)
+    assert got == want
+    assert any(abs(u) == 2.0 for row in got for u in row)  # the limit reached too
+
+
+def test_one_edit_changes_the_scalar_sta_do_and_its_batch_twin():
+    line = "offset = -rho_f * inv_b0  # Eq. 42 with b0"
+    edited = dataclasses.replace(equations.STA_DO, template=equations.STA_DO.template.replace(
+        line, line.replace("-rho_f", "-0.5 * rho_f")))  # half the compensation
+    assert edited.template != equations.STA_DO.template
+
+    class Edited(StaDo):
+        __slots__ = ()
+        step = equations.scalar(edited, MAX_SUBSTEPS=MAX_SUBSTEPS)
+
+    def edited_laws() -> list[StaDo]:
+        laws = _sta_do_laws(20, "practical")
+        return [Edited(s.sta.k1, s.sta.k2, 1e-3, u_max_v=2.0, b0=s.b0) for s in laws]
+
+    batch = StaDoLaw(edited_laws())
+    batch._step = equations.batch(edited, PAPER=False)
+    want, got = _law_runs(edited_laws(), batch, 200, 4)
+    assert got == want
+    original, _ = _law_runs(_sta_do_laws(20, "practical"),
+                            StaDoLaw(_sta_do_laws(20, "practical")), 200, 4)
+    assert want != original
