@@ -261,6 +261,46 @@ def step(self, ref, x, vel):
 )
 
 
+# The non-singular terminal sliding surface (Eq. 43) the STA (Eq. 44) runs on. x, xref: the
+# position and its reference, xdot: the velocity (measured or the differentiator's, Eq. 40),
+# ref_rate: the reference's rate.
+NTSM = Law(
+    name="NtsmSta",
+    template="""
+e = x - xref
+edot = xdot - ref_rate
+s2 = e + beta1 * copysign(abs(edot) ** (5.0 / 3.0), edot)  # Eq. 43
+""",
+    scalar={"x": "position_m", "xref": "reference_m", "ref_rate": "self.reference_rate_mps",
+            "beta1": "self.beta1"},
+    options={},
+    scalar_frame='''
+def step(self, reference_m, position_m, velocity_mps=nan, periods=1):
+    """One sample of Eq. 43, 44 (generated from ehss_rt.control.equations)."""
+    if self._true_velocity:
+        xdot = velocity_mps if velocity_mps == velocity_mps else 0.0
+    else:
+        xdot = self.diff.step(position_m, periods)  # Eq. 40
+        self.velocity_est_mps = xdot
+{body}
+    self.e_m = e
+    self.s = s2
+    return self.sta.update(s2, 0.0, periods)  # Eq. 44
+''',
+    gains={"beta1": "beta1"},
+    numpy_frame='''
+def step(self, xref, x, vel):
+    if self.true_velocity:
+        xdot = np.where(np.isnan(vel), 0.0, vel)
+    else:
+        xdot = self.diff.step(x)  # Eq. 40
+    ref_rate = 0.0  # the step reference's rate between its edges (ehss_rt.reference)
+    ({gains},) = self.gains
+{body}
+    return self.sta.update(s2, 0.0)  # Eq. 44
+''',
+)
+
 def _split(law: Law) -> tuple[list[ast.stmt], ast.expr | None, ast.expr | None]:
     """The template's body before its limit, and the limit's arguments (None without)."""
     body = _parse(law.template)

@@ -20,13 +20,13 @@ which bridge a gap as their modules describe.
 
 from __future__ import annotations
 
-from math import copysign, isfinite, nan
+from math import isfinite, nan
 
+from ehss_rt.control import equations
 from ehss_rt.control.differentiator import LevantDifferentiator, differentiator_for
 from ehss_rt.control.sta import SuperTwisting
 
 VELOCITY_SOURCES = ("differentiator", "true")
-_FIVE_THIRDS = 5.0 / 3.0
 
 
 class NtsmSta:
@@ -93,16 +93,6 @@ class NtsmSta:
         if beta1 is not None:
             self.beta1 = float(beta1)
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
-             periods: int = 1) -> float:
-        if self._true_velocity:
-            xdot = velocity_mps if velocity_mps == velocity_mps else 0.0
-        else:
-            xdot = self.diff.step(position_m, periods)  # Eq. 40
-            self.velocity_est_mps = xdot
-        e = position_m - reference_m
-        self.e_m = e
-        edot = xdot - self.reference_rate_mps
-        s2 = e + self.beta1 * copysign(abs(edot) ** _FIVE_THIRDS, edot)  # Eq. 43
-        self.s = s2
-        return self.sta.update(s2, 0.0, periods)  # Eq. 44
+    # Eq. 43, 44: the surface generated from the law's one template
+    # (ehss_rt.control.equations.NTSM), which the batch engine's form comes from too.
+    step = equations.scalar(equations.NTSM)

@@ -297,23 +297,23 @@ class StaDoLaw:
 
 
 class NtsmLaw:
-    """NtsmSta.step (Eq. 43, 44) over N points."""
+    """NtsmSta.step (Eq. 43, 44) over N points: the numpy form generated from the law's one
+    template (ehss_rt.control.equations.NTSM)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
         self.sta = StaBatch([law.sta for law in laws])
         self.diff = DiffBatch([law.diff for law in laws])
-        self.beta1 = np.array([law.beta1 for law in laws])
+        law = equations_control.NTSM
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         self.true_velocity = laws[0]._true_velocity
+        self._step = equations_control.batch(law)
 
     def reset(self, mask: np.ndarray) -> None:
         self.sta.reset(mask)
         self.diff.reset(mask)
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        xdot = np.where(np.isnan(vel), 0.0, vel) if self.true_velocity else self.diff.step(pos)
-        e = pos - ref
-        s2 = e + self.beta1 * np.copysign(np.abs(xdot) ** (5.0 / 3.0), xdot)  # Eq. 43
-        return self.sta.update(s2, 0.0)  # Eq. 44
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 class PidLaw:

@@ -12,9 +12,10 @@ import pytest
 
 from ehss_rt.control import equations
 from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
+from ehss_rt.control.ntsm import NtsmSta
 from ehss_rt.control.sta import SuperTwisting
 from ehss_rt.control.sta_do import StaDo
-from ehss_rt.sweep.batch import DiffBatch, StaBatch, StaDoLaw
+from ehss_rt.sweep.batch import DiffBatch, NtsmLaw, StaBatch, StaDoLaw
 
 STA_EULER = "u = v - k1 * copysign(sqrt(abs(s)), s)"
 
@@ -211,3 +212,46 @@ def test_one_edit_changes_the_scalar_sta_do_and_its_batch_twin():
     original, _ = _law_runs(_sta_do_laws(20, "practical"),
                             StaDoLaw(_sta_do_laws(20, "practical")), 200, 4)
     assert want != original
+
+
+def _ntsm_laws(n: int, velocity: str, beta_scale: float = 1.0,
+               cls: type[NtsmSta] = NtsmSta) -> list[NtsmSta]:
+    rng = np.random.default_rng(31)
+    return [cls(float(k3), float(k4), beta_scale * float(b), 1e-3, u_max_v=2.0,
+                    velocity=velocity)
+            for k3, k4, b in zip(rng.uniform(3.0, 8.0, n), rng.uniform(0.005, 0.05, n),
+                                 rng.uniform(0.5, 5.0, n), strict=True)]
+
+
+@pytest.mark.parametrize(("make", "batch_cls"), [
+    (lambda: _ntsm_laws(40, "differentiator"), NtsmLaw),
+    (lambda: _ntsm_laws(40, "true"), NtsmLaw),
+], ids=["ntsm_differentiator", "ntsm_true_velocity"])
+def test_ntsm_and_pid_array_forms_are_the_float_forms_bit_for_bit(make, batch_cls):
+    want, got = _law_runs(make(), batch_cls(make()), 300, 6)
+    assert got == want
+    limit = make()[0].u_max_v
+    assert any(abs(u) == limit for row in got for u in row)  # the limit reached too
+
+
+@pytest.mark.parametrize(("law", "line", "gain", "make", "batch_cls"), [
+    (equations.NTSM, "beta1 *", "2.0 * beta1 *",
+     lambda scale, cls=NtsmSta: _ntsm_laws(20, "differentiator", scale, cls), NtsmLaw),
+], ids=["ntsm"])
+def test_one_edit_changes_the_scalar_ntsm_and_pid_and_their_batch_twins(
+        law, line, gain, make, batch_cls):
+    # The edit: one gain doubled in the template only; the same law as that gain doubled
+    # in the constructor, exactly ((2.0 * g) * x is the product the doubled gain gives).
+    edited = dataclasses.replace(law, template=law.template.replace(line, gain))
+    assert edited.template != law.template
+    cls = type(make(1.0)[0])
+    edited_cls = type("Edited", (cls,), {"__slots__": (), "step": equations.scalar(edited)})
+
+    want, _ = _law_runs(make(2.0), batch_cls(make(2.0)), 200, 9)
+    got_scalar, _ = _law_runs(make(1.0, edited_cls), batch_cls(make(1.0)), 200, 9)
+    assert got_scalar == want
+    batch = batch_cls(make(1.0))
+    batch._step = equations.batch(edited)
+    _, got_batch = _law_runs(make(1.0), batch, 200, 9)
+    assert got_batch == want
+    assert _law_runs(make(1.0), batch_cls(make(1.0)), 200, 9)[0] != want
