@@ -301,6 +301,72 @@ def step(self, xref, x, vel):
 ''',
 )
 
+# The PID baseline (no equation in the paper): the derivative on the measurement through a
+# first-order filter x_f, clamping anti-windup. x, xref: the position and its reference.
+PID = Law(
+    name="Pid",
+    template="""
+e = xref - x
+xdot = (x - x_f) * inv_tf
+x_f = x_f + a * (x - x_f)
+u = kp * e + ki * integral - kd * xdot
+di = e * dt
+if (u > u_max and di > 0.0) or (u < -u_max and di < 0.0):
+    di = 0.0  # clamping: do not integrate further into saturation
+integral = integral + di
+u = limit(u, u_max)
+""",
+    scalar={"x": "position_m", "xref": "reference_m", "inv_tf": "self._inv_tf", "a": "self._a",
+            "kp": "self.kp", "ki": "self.ki", "kd": "self.kd", "dt": "self.dt_s"},
+    options={},
+    scalar_frame='''
+def step(self, reference_m, position_m, velocity_mps=nan, periods=1):
+    """One PID sample (generated from ehss_rt.control.equations)."""
+    if not self._started:
+        self.x_f = position_m
+        self._started = True
+    elif periods > 1:  # the gap's other periods, the last sample held (pid.py's docstring)
+        self.integral += (periods - 1) * self.di
+        d = (position_m - self.x_last) / periods
+        lag = d / self._a  # the filter's steady lag behind a ramp of d per period
+        self.x_f = (position_m - lag
+                    + (1.0 - self._a) ** (periods - 1) * (self.x_f - self.x_last - d + lag))
+    self.x_last = position_m
+    x_f = self.x_f
+    integral = self.integral
+    u_max = self.u_max_v
+{body}
+    self.s = -e  # same sign convention as the sliding variables: x - x_ref
+    self.velocity_est_mps = xdot
+    self.x_f = x_f
+    self.integral = integral
+    self.di = di
+    if {x} > {hi}:
+        return {hi}
+    if {x} < -{hi}:
+        return -{hi}
+    return {x}
+''',
+    gains={"kp": "kp", "ki": "ki", "kd": "kd", "a": "_a", "inv_tf": "_inv_tf",
+           "u_max": "u_max_v"},
+    numpy_frame='''
+def step(self, xref, x, vel):
+    fresh = ~self.started
+    if fresh.any():  # the first sample after reset: the filter starts at it
+        self.x_f = np.where(fresh, x, self.x_f)
+        self.started = self.started | fresh
+    x_f = self.x_f
+    integral = self.integral
+    dt = self.dt
+    ({gains},) = self.gains
+{body}
+    self.x_f = x_f
+    self.integral = integral
+    return np.clip({x}, -{hi}, {hi})
+''',
+)
+
+
 def _split(law: Law) -> tuple[list[ast.stmt], ast.expr | None, ast.expr | None]:
     """The template's body before its limit, and the limit's arguments (None without)."""
     body = _parse(law.template)

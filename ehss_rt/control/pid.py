@@ -31,6 +31,8 @@ from __future__ import annotations
 
 from math import exp, isfinite, nan
 
+from ehss_rt.control import equations
+
 KP_DEFAULT = 100.0  # V/m: 10 V (the limit) at the paper's 0.1 m step
 KI_DEFAULT = 2.0  # V/(m s)
 KD_DEFAULT = 0.0  # V s/m: available, but D on the measurement did not help on this plant
@@ -126,33 +128,6 @@ class Pid:
             self._a = 1.0 - exp(-self.dt_s / self.tf_s)
             self._inv_tf = 1.0 / self.tf_s
 
-    def step(self, reference_m: float, position_m: float, velocity_mps: float = nan,
-             periods: int = 1) -> float:
-        # PID baseline (no equation in the paper)
-        if not self._started:
-            self.x_f = position_m
-            self._started = True
-        elif periods > 1:  # the gap's other periods, the last sample held (module docstring)
-            self.integral += (periods - 1) * self.di
-            d = (position_m - self.x_last) / periods
-            lag = d / self._a  # the filter's steady lag behind a ramp of d per period
-            self.x_f = (position_m - lag
-                        + (1.0 - self._a) ** (periods - 1) * (self.x_f - self.x_last - d + lag))
-        self.x_last = position_m
-        e = reference_m - position_m
-        self.s = -e  # same sign convention as the sliding variables: x - x_ref
-        xdot = (position_m - self.x_f) * self._inv_tf
-        self.velocity_est_mps = xdot
-        self.x_f += self._a * (position_m - self.x_f)
-        u = self.kp * e + self.ki * self.integral - self.kd * xdot
-        u_max = self.u_max_v
-        di = e * self.dt_s
-        if (u > u_max and di > 0.0) or (u < -u_max and di < 0.0):
-            di = 0.0
-        self.integral += di
-        self.di = di
-        if u > u_max:
-            return u_max
-        if u < -u_max:
-            return -u_max
-        return u
+    # The PID step generated from the law's one template (ehss_rt.control.equations.PID),
+    # which the batch engine's form comes from too.
+    step = equations.scalar(equations.PID)

@@ -10,9 +10,12 @@ metrics over the live cycles (ehss_rt.report.metrics_from_columns).
 
 The plant's input, right-hand side and stops are not written here: they are the numpy forms
 generated from the one set of equations the scalar step is generated from
-(ehss_rt.plant.equations). What is still written twice: the laws' updates and the
-supervisor's checks (left for the laws' step() to settle first). Every constant is read from
-the scalar objects
+(ehss_rt.plant.equations). Nor are the laws' updates (STA, differentiator, STA+DO's observer,
+NTSM's surface, PID): their numpy forms, the one-period case, are generated from the
+templates the scalar laws' step() come from (ehss_rt.control.equations); the classes here only
+hold the arrays. What is still written twice, left for a later change: the supervisor's
+checks in ``simulate`` (start-up gating, ramp-in, clamp, slew, the limits, latched trips)
+beside ehss_rt.core.safety.Supervisor.check. Every constant is read from the scalar objects
 built for each point (FullPlant._c, IntervalPlant._c, the laws' gains, the Supervisor's
 limits), so the derived numbers have one definition. tests/sweep/test_batch_equivalence.py
 runs random points of each controller through both and keeps the twins honest.
@@ -212,10 +215,6 @@ def identify_input_gain(cfgs: Sequence[dict[str, Any]], u_v: float | None = None
 # ---- control laws -------------------------------------------------------------------
 
 
-def _sgn_sqrt(x: np.ndarray) -> np.ndarray:
-    return np.copysign(np.sqrt(np.abs(x)), x)
-
-
 class StaBatch:
     """SuperTwisting.update (Eq. 38, Euler) with its anti-windup, over N points: the numpy
     form generated from the law's one template (ehss_rt.control.equations.STA)."""
@@ -317,20 +316,18 @@ class NtsmLaw:
 
 
 class PidLaw:
-    """Pid.step over N points."""
+    """Pid.step over N points: the numpy form generated from the law's one template
+    (ehss_rt.control.equations.PID)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
-        self.kp = np.array([p.kp for p in laws])
-        self.ki = np.array([p.ki for p in laws])
-        self.kd = np.array([p.kd for p in laws])
-        self.a = np.array([p._a for p in laws])
-        self.inv_tf = np.array([p._inv_tf for p in laws])
+        law = equations_control.PID
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         self.dt = laws[0].dt_s
-        self.u_max = np.array([p.u_max_v for p in laws])
         n = len(laws)
         self.integral = np.zeros(n)
         self.x_f = np.zeros(n)
         self.started = np.zeros(n, dtype=bool)
+        self._step = equations_control.batch(law)
 
     def reset(self, mask: np.ndarray) -> None:
         self.integral[mask] = 0.0
@@ -338,19 +335,7 @@ class PidLaw:
         self.started[mask] = False
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        fresh = ~self.started
-        if fresh.any():
-            self.x_f = np.where(fresh, pos, self.x_f)
-            self.started = self.started | fresh
-        e = ref - pos
-        xdot = (pos - self.x_f) * self.inv_tf
-        self.x_f = self.x_f + self.a * (pos - self.x_f)
-        u = self.kp * e + self.ki * self.integral - self.kd * xdot
-        u_max = self.u_max
-        di = e * self.dt
-        hold = ((u > u_max) & (di > 0.0)) | ((u < -u_max) & (di < 0.0))
-        self.integral = np.where(hold, self.integral, self.integral + di)
-        return np.clip(u, -u_max, u_max)
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 LAWS = {"sta": StaLaw, "sta_do": StaDoLaw, "ntsm": NtsmLaw, "pid": PidLaw}

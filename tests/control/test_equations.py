@@ -13,9 +13,10 @@ import pytest
 from ehss_rt.control import equations
 from ehss_rt.control.differentiator import MAX_SUBSTEPS, LevantDifferentiator
 from ehss_rt.control.ntsm import NtsmSta
+from ehss_rt.control.pid import Pid
 from ehss_rt.control.sta import SuperTwisting
 from ehss_rt.control.sta_do import StaDo
-from ehss_rt.sweep.batch import DiffBatch, NtsmLaw, StaBatch, StaDoLaw
+from ehss_rt.sweep.batch import DiffBatch, NtsmLaw, PidLaw, StaBatch, StaDoLaw
 
 STA_EULER = "u = v - k1 * copysign(sqrt(abs(s)), s)"
 
@@ -223,10 +224,19 @@ def _ntsm_laws(n: int, velocity: str, beta_scale: float = 1.0,
                                  rng.uniform(0.5, 5.0, n), strict=True)]
 
 
+def _pid_laws(n: int, kp_scale: float = 1.0, cls: type[Pid] = Pid) -> list[Pid]:
+    rng = np.random.default_rng(41)
+    return [cls(kp_scale * float(kp), float(ki), float(kd), float(tf), 1e-3, u_max_v=1.0)
+            for kp, ki, kd, tf in zip(rng.uniform(20.0, 200.0, n), rng.uniform(0.0, 5.0, n),
+                                      rng.uniform(0.0, 2.0, n), rng.uniform(0.005, 0.05, n),
+                                      strict=True)]
+
+
 @pytest.mark.parametrize(("make", "batch_cls"), [
     (lambda: _ntsm_laws(40, "differentiator"), NtsmLaw),
     (lambda: _ntsm_laws(40, "true"), NtsmLaw),
-], ids=["ntsm_differentiator", "ntsm_true_velocity"])
+    (lambda: _pid_laws(40), PidLaw),
+], ids=["ntsm_differentiator", "ntsm_true_velocity", "pid"])
 def test_ntsm_and_pid_array_forms_are_the_float_forms_bit_for_bit(make, batch_cls):
     want, got = _law_runs(make(), batch_cls(make()), 300, 6)
     assert got == want
@@ -237,7 +247,9 @@ def test_ntsm_and_pid_array_forms_are_the_float_forms_bit_for_bit(make, batch_cl
 @pytest.mark.parametrize(("law", "line", "gain", "make", "batch_cls"), [
     (equations.NTSM, "beta1 *", "2.0 * beta1 *",
      lambda scale, cls=NtsmSta: _ntsm_laws(20, "differentiator", scale, cls), NtsmLaw),
-], ids=["ntsm"])
+    (equations.PID, "kp * e", "2.0 * kp * e",
+     lambda scale, cls=Pid: _pid_laws(20, scale, cls), PidLaw),
+], ids=["ntsm", "pid"])
 def test_one_edit_changes_the_scalar_ntsm_and_pid_and_their_batch_twins(
         law, line, gain, make, batch_cls):
     # The edit: one gain doubled in the template only; the same law as that gain doubled
