@@ -1,22 +1,26 @@
 """The control laws' per-step arithmetic, written once, and the code generated from it.
 
-Each law's update is one template in plain Python over named gains and states (the paper's
-equation numbers in its comments). From it come, compiled once:
+Each law (STA, differentiator, STA+DO's observer, NTSM's surface, PID) is one template in
+plain Python over named gains and states, the paper's equation numbers in its comments, and
+two frames: the bookkeeping around it that differs between the forms. From them come,
+compiled once:
 
-* the scalar law's method (``SuperTwisting.update``): the template with its gains read from
-  the object (``k1`` -> ``self.k1``), between the scalar bookkeeping (the gap of ``periods``
-  sample periods, the stored state, the saturation flag), on plain floats;
+* the scalar law's method (``SuperTwisting.update``, ``LevantDifferentiator.step``, ...):
+  the template with its gains as the object holds them (``k1`` -> ``self.k1``; a name may
+  stand for an expression, as STA+DO's filter weight over a gap), inside the scalar frame
+  (the gap of ``periods`` sample periods, the stored state, the saturation flag), on plain
+  floats -- the same statements the hand-written step had, so the same cost;
 * the batch engine's numpy form (:mod:`ehss_rt.sweep.batch`), the one-period case over one
   array per point: a data-dependent ``if`` becomes ``np.where``, ``and``/``or`` become
-  ``&``/``|``, ``copysign``/``sqrt``/``abs`` the numpy ufuncs.
+  ``&``/``|``, ``copysign``/``sqrt``/``abs`` the numpy ufuncs; its gains one array each.
 
 So a change to a law's equation is one edit here (tests/control/test_equations.py makes one
-and sees it in the scalar law and in the batch). Template rules: an ``if`` on an upper-case
-name is an option -- in the scalar form a test of the object's flag (``IMPLICIT`` ->
-``self._implicit``, as the hand-written law branched), in the numpy form resolved when the
-code is generated; any other ``if`` (``elif`` chains too) assigns plain names, a name it does
-not assign in a branch keeps its value; ``u = limit(u, u_max)`` ends the template: the
-scalar form returns the limited command and sets ``saturated``, the numpy form clips.
+per law and sees it in the scalar law and in the batch). Template rules: an ``if`` on an
+upper-case name is an option -- in the scalar form a test of the object's flag (``IMPLICIT``
+-> ``self._implicit``, as the hand-written law branched), in the numpy form resolved when the
+code is generated; any other ``if`` (``elif`` chains and nested ifs too) assigns plain names,
+a name it does not assign in a branch keeps its value; a template may end with
+``u = limit(u, u_max)``: the scalar frame returns the limited command, the numpy one clips.
 """
 
 from __future__ import annotations
