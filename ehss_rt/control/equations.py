@@ -14,7 +14,7 @@ compiled once:
   array per point: a data-dependent ``if`` becomes ``np.where``, ``and``/``or`` become
   ``&``/``|``, ``copysign``/``sqrt``/``abs`` the numpy ufuncs; its gains one array each.
 
-So a change to a law's equation is one edit here (tests/control/test_equations.py makes one
+So a change to a law's equation is one edit here (tests/control/test_law_equations.py makes one
 per law and sees it in the scalar law and in the batch). Template rules: an ``if`` on an
 upper-case name is an option -- in the scalar form a test of the object's flag (``IMPLICIT``
 -> ``self._implicit``, as the hand-written law branched), in the numpy form resolved when the
