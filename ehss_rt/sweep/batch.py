@@ -10,9 +10,12 @@ metrics over the live cycles (ehss_rt.report.metrics_from_columns).
 
 The plant's input, right-hand side and stops are not written here: they are the numpy forms
 generated from the one set of equations the scalar step is generated from
-(ehss_rt.plant.equations). What is still written twice: the laws' updates and the
-supervisor's checks (left for the laws' step() to settle first). Every constant is read from
-the scalar objects
+(ehss_rt.plant.equations). Nor are the laws' updates (STA, differentiator, STA+DO's observer,
+NTSM's surface, PID): their numpy forms, the one-period case, are generated from the
+templates the scalar laws' step() come from (ehss_rt.control.equations); the classes here only
+hold the arrays. What is still written twice, left for a later change: the supervisor's
+checks in ``simulate`` (start-up gating, ramp-in, clamp, slew, the limits, latched trips)
+beside ehss_rt.core.safety.Supervisor.check. Every constant is read from the scalar objects
 built for each point (FullPlant._c, IntervalPlant._c, the laws' gains, the Supervisor's
 limits), so the derived numbers have one definition. tests/sweep/test_batch_equivalence.py
 runs random points of each controller through both and keeps the twins honest.
@@ -31,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from ehss_rt.config import B0_FROM_PLANT_FILE, ConfigError
+from ehss_rt.control import equations as equations_control
 from ehss_rt.metrics import SETTLING_BAND
 from ehss_rt.plant import b0_from_plant_file, equations
 from ehss_rt.runner import command_limit
@@ -211,61 +215,45 @@ def identify_input_gain(cfgs: Sequence[dict[str, Any]], u_v: float | None = None
 # ---- control laws -------------------------------------------------------------------
 
 
-def _sgn_sqrt(x: np.ndarray) -> np.ndarray:
-    return np.copysign(np.sqrt(np.abs(x)), x)
-
-
 class StaBatch:
-    """SuperTwisting.update (Eq. 38, Euler) with its anti-windup, over N points."""
+    """SuperTwisting.update (Eq. 38, Euler) with its anti-windup, over N points: the numpy
+    form generated from the law's one template (ehss_rt.control.equations.STA)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
-        self.k1 = np.array([s.k1 for s in laws])
-        self.hk2 = np.array([s.dt_s * s.k2 for s in laws])
-        self.u_max = np.array([s.u_max_v for s in laws])
-        self.anti_windup = laws[0].anti_windup
+        law = equations_control.STA
+        # the gains in the template's order, one array each, read from the scalar laws
+        self.gains = [np.array([getattr(s, attr) for s in laws]) for attr in law.gains.values()]
+        self.h = laws[0].dt_s
         self.v = np.zeros(len(laws))
+        self._update = equations_control.batch(law, IMPLICIT=False,
+                                               ANTI_WINDUP=laws[0].anti_windup)
 
     def reset(self, mask: np.ndarray) -> None:
         self.v[mask] = 0.0
 
     def update(self, s: np.ndarray, offset: np.ndarray | float) -> np.ndarray:
-        v = self.v
-        u = v - self.k1 * _sgn_sqrt(s)
-        dv = -self.hk2 * np.sign(s)
-        u = u + offset
-        u_max = self.u_max
-        if self.anti_windup:
-            dv = np.where(((u > u_max) & (dv > 0.0)) | ((u < -u_max) & (dv < 0.0)), 0.0, dv)
-        self.v = v + dv
-        return np.clip(u, -u_max, u_max)
+        return self._update(self, s, offset)  # type: ignore[no-any-return]
 
 
 class DiffBatch:
-    """LevantDifferentiator.step (Eq. 40, Euler) over N points."""
+    """LevantDifferentiator.step (Eq. 40, Euler) over N points: the numpy form generated
+    from the law's one template (ehss_rt.control.equations.DIFFERENTIATOR)."""
 
     def __init__(self, diffs: Sequence[Any]) -> None:
-        self.lam = np.array([d.lam for d in diffs])
-        self.halpha = np.array([d._halpha for d in diffs])
+        law = equations_control.DIFFERENTIATOR
+        self.gains = [np.array([getattr(d, attr) for d in diffs]) for attr in law.gains.values()]
         self.h = diffs[0].dt_s
         n = len(diffs)
         self.z = np.zeros(n)
         self.v = np.zeros(n)
         self.started = np.zeros(n, dtype=bool)
+        self._step = equations_control.batch(law, IMPLICIT=False)
 
     def reset(self, mask: np.ndarray) -> None:
         self.started[mask] = False
 
     def step(self, f: np.ndarray) -> np.ndarray:
-        fresh = ~self.started
-        if fresh.any():
-            self.z = np.where(fresh, f, self.z)
-            self.v = np.where(fresh, 0.0, self.v)
-            self.started = self.started | fresh
-        e = f - self.z
-        u = self.v + self.lam * _sgn_sqrt(e)
-        self.v = self.v + self.halpha * np.sign(e)
-        self.z = self.z + self.h * u
-        return u
+        return self._step(self, f)  # type: ignore[no-any-return]
 
 
 class StaLaw:
@@ -280,18 +268,18 @@ class StaLaw:
 
 
 class StaDoLaw:
-    """StaDo.step (Eq. 39-42; practical or paper form) over N points."""
+    """StaDo.step (Eq. 39-42; practical or paper form) over N points: the numpy form
+    generated from the law's one template (ehss_rt.control.equations.STA_DO)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
         self.sta = StaBatch([law.sta for law in laws])
         self.diff = DiffBatch([law.diff for law in laws])
-        self.paper = laws[0]._paper
-        self.b0 = np.array([law.b0 for law in laws])
-        self.a = np.array([law._a for law in laws])
-        self.inv_b0 = np.array([law._inv_b0 for law in laws])
+        law = equations_control.STA_DO
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         n = len(laws)
         self.rho_hat = np.zeros(n)
         self.u_prev = np.zeros(n)
+        self._step = equations_control.batch(law, PAPER=laws[0]._paper)
 
     def applied(self, u_out: np.ndarray) -> None:
         """The loop reports what the valve got: the observer's known input (Eq. 41)."""
@@ -304,57 +292,42 @@ class StaDoLaw:
         self.u_prev[mask] = 0.0
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        xdot = self.diff.step(pos)  # Eq. 40
-        s = pos - ref  # Eq. 34
-        if self.paper:
-            rho = xdot - pos - self.u_prev  # Eq. 41
-            self.rho_hat = rho
-            offset = -(pos + rho)  # Eq. 42
-        else:
-            rho = xdot - self.b0 * self.u_prev  # Eq. 41 with b0
-            rho_f = self.rho_hat + self.a * (rho - self.rho_hat)
-            self.rho_hat = rho_f
-            offset = -rho_f * self.inv_b0  # Eq. 42 with b0
-        u = self.sta.update(s, offset)
-        self.u_prev = u
-        return u
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 class NtsmLaw:
-    """NtsmSta.step (Eq. 43, 44) over N points."""
+    """NtsmSta.step (Eq. 43, 44) over N points: the numpy form generated from the law's one
+    template (ehss_rt.control.equations.NTSM)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
         self.sta = StaBatch([law.sta for law in laws])
         self.diff = DiffBatch([law.diff for law in laws])
-        self.beta1 = np.array([law.beta1 for law in laws])
+        law = equations_control.NTSM
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         self.true_velocity = laws[0]._true_velocity
+        self._step = equations_control.batch(law)
 
     def reset(self, mask: np.ndarray) -> None:
         self.sta.reset(mask)
         self.diff.reset(mask)
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        xdot = np.where(np.isnan(vel), 0.0, vel) if self.true_velocity else self.diff.step(pos)
-        e = pos - ref
-        s2 = e + self.beta1 * np.copysign(np.abs(xdot) ** (5.0 / 3.0), xdot)  # Eq. 43
-        return self.sta.update(s2, 0.0)  # Eq. 44
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 class PidLaw:
-    """Pid.step over N points."""
+    """Pid.step over N points: the numpy form generated from the law's one template
+    (ehss_rt.control.equations.PID)."""
 
     def __init__(self, laws: Sequence[Any]) -> None:
-        self.kp = np.array([p.kp for p in laws])
-        self.ki = np.array([p.ki for p in laws])
-        self.kd = np.array([p.kd for p in laws])
-        self.a = np.array([p._a for p in laws])
-        self.inv_tf = np.array([p._inv_tf for p in laws])
+        law = equations_control.PID
+        self.gains = [np.array([getattr(x, attr) for x in laws]) for attr in law.gains.values()]
         self.dt = laws[0].dt_s
-        self.u_max = np.array([p.u_max_v for p in laws])
         n = len(laws)
         self.integral = np.zeros(n)
         self.x_f = np.zeros(n)
         self.started = np.zeros(n, dtype=bool)
+        self._step = equations_control.batch(law)
 
     def reset(self, mask: np.ndarray) -> None:
         self.integral[mask] = 0.0
@@ -362,19 +335,7 @@ class PidLaw:
         self.started[mask] = False
 
     def step(self, ref: np.ndarray, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
-        fresh = ~self.started
-        if fresh.any():
-            self.x_f = np.where(fresh, pos, self.x_f)
-            self.started = self.started | fresh
-        e = ref - pos
-        xdot = (pos - self.x_f) * self.inv_tf
-        self.x_f = self.x_f + self.a * (pos - self.x_f)
-        u = self.kp * e + self.ki * self.integral - self.kd * xdot
-        u_max = self.u_max
-        di = e * self.dt
-        hold = ((u > u_max) & (di > 0.0)) | ((u < -u_max) & (di < 0.0))
-        self.integral = np.where(hold, self.integral, self.integral + di)
-        return np.clip(u, -u_max, u_max)
+        return self._step(self, ref, pos, vel)  # type: ignore[no-any-return]
 
 
 LAWS = {"sta": StaLaw, "sta_do": StaDoLaw, "ntsm": NtsmLaw, "pid": PidLaw}
