@@ -38,7 +38,7 @@ MODULES: dict[str, list[str]] = {
     "drivers/device_clock.py": ["tests/drivers/test_device_clock.py"],
     "drivers/modbus_wire.py": ["tests/drivers/test_modbus_hostile.py"],
     "ehss_rt/console/tunables.py": ["tests/console/test_mailbox_tunables.py"],
-    "ehss_rt/core/mailbox.py": ["tests/core/test_mailbox_protocol.py", "tests/core/test_mailbox.py",
+    "ehss_rt/core/mailbox.py": ["tests/core/test_mailbox.py",
                                 "tests/console/test_mailbox_tunables.py"],
     "ehss_rt/control/sta.py": ["tests/control/test_sta.py"],
     "ehss_rt/control/sta_do.py": ["tests/control/test_sta_do.py"],
