@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from ehss_rt.plant.equations import _parse, _src, _targets
+from ehss_rt.plant.equations import _parse, _specialise, _src, _targets
 
 
 @dataclass(frozen=True, eq=False)  # hashed by identity: the compiled forms are cached
@@ -462,17 +462,6 @@ class _Numpy(ast.NodeTransformer):
         return ast.Call(ast.Attribute(ast.Name("np", ast.Load()), "where", ast.Load()),
                         [node.test, node.body, node.orelse], [])
 
-
-def _specialise(body: list[ast.stmt], flags: dict[str, bool]) -> list[ast.stmt]:
-    out: list[ast.stmt] = []
-    for s in body:
-        if isinstance(s, ast.If) and isinstance(s.test, ast.Name) and s.test.id in flags:
-            out += _specialise(s.body if flags[s.test.id] else s.orelse, flags)
-        elif isinstance(s, ast.If):
-            out.append(ast.If(s.test, _specialise(s.body, flags), _specialise(s.orelse, flags)))
-        else:
-            out.append(s)
-    return out
 
 
 def _as_assign(s: ast.stmt) -> tuple[str, ast.expr]:

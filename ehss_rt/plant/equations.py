@@ -145,10 +145,11 @@ def _parse(src: str) -> list[ast.stmt]:
 
 
 def _specialise(body: list[ast.stmt], flags: dict[str, bool]) -> list[ast.stmt]:
-    """Resolve the option ifs."""
+    """Resolve the option ifs: an ``if NAME:`` whose NAME is a key of ``flags`` keeps only the
+    branch the flag selects (``flags_of`` gives every one of :data:`OPTIONS`)."""
     out: list[ast.stmt] = []
     for s in body:
-        if isinstance(s, ast.If) and isinstance(s.test, ast.Name) and s.test.id in OPTIONS:
+        if isinstance(s, ast.If) and isinstance(s.test, ast.Name) and s.test.id in flags:
             out += _specialise(s.body if flags[s.test.id] else s.orelse, flags)
         elif isinstance(s, ast.If):
             out.append(ast.If(s.test, _specialise(s.body, flags), _specialise(s.orelse, flags)))
